@@ -1,0 +1,886 @@
+"""C2RL: Constrained Contrastive Reinforcement Learning, in one file.
+
+Reproduces Wang, Yang, Wang & Lan, "Constrained Contrastive Reinforcement Learning" (C2RL): a
+Dreamer-style agent (Hafner et al., 2019a) whose RSSM world model is trained without pixel
+reconstruction, from reward likelihood, a KL term and two contrastive losses:
+
+    SSCL  same-segment InfoNCE, negatives = other steps of the same sequence    (Eq. 4, 9)
+    DSCL  multi-positive InfoNCE over the whole batch, positives = equal
+          discretized limited return                                       (Eq. 5, 9, 10)
+
+Equation -> function:
+    Eq. 1        RSSM.img_step / RSSM.obs_step / WorldModel.reward
+    Eq. 4, 9     sscl_loss                     (SSCL term, compatibility f_θ1)
+    Eq. 5, 9     dscl_loss                     (DSCL term, compatibility f_θ2)
+    Eq. 9        world_model_loss              (the whole world-model objective)
+    Eq. 10       limited_returns, discretize_returns
+    Eq. 11       Actor
+    Eq. 12       lambda_return
+    Eq. 13, 14   behaviour_loss
+
+Dimension legend: T sequence length, B batch, N = T·B flattened samples, H imagination
+horizon, A action size, E embedding size, D compatibility size, F = stoch + deter feature size.
+Sequences are time-major: [T, B, ...].
+
+Run:  python c2rl.py --task reacher_easy          (see --help for every hyperparameter)
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import logging
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless: Mesa's EGL works with no setup; glfw needs a display
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# --- config -------------------------------------------------------------------------------------
+
+PAPER_TASKS = ("reacher_easy", "walker_walk", "cheetah_run", "ball_in_cup_catch", "finger_spin",
+               "cartpole_swingup")
+PLANET_ACTION_REPEAT = {"cartpole": 8, "reacher": 4, "cheetah": 4, "finger": 2, "ball_in_cup": 4,
+                        "walker": 2}
+
+
+def arg(default, help):
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class Config:
+    task: str = arg("reacher_easy", "dm_control suite task as domain_task, e.g. walker_walk")
+    preset: str = arg("paper", "paper | cpu | tiny: hyperparameter set; explicit flags override it")
+    method: str = arg("c2rl", "c2rl (SSCL + β·DSCL) or cvrl (one InfoNCE over the whole batch)")
+    seed: int = arg(0, "seed for torch, the replay sampler, exploration and the environment")
+    device: str = arg("auto", "auto | cpu | cuda (auto picks CUDA when present)")
+    threads: int = arg(0, "torch CPU threads (0: one per core)")
+    logdir: str = arg("", "run directory (empty: runs/{task}__{method}__seed{seed}__{time})")
+    deterministic: bool = arg(False, "deterministic algorithms everywhere (slower on GPU)")
+    # environment
+    steps: int = arg(1_000_000, "total environment steps (after action repeat) to train for")
+    action_repeat: int = arg(2, "environment steps per agent action")
+    time_limit: int = arg(1000, "environment steps per episode")
+    image_size: int = arg(64, "square RGB observation size in pixels")
+    camera: int = arg(0, "MuJoCo camera id rendered as the observation")
+    fast_render: bool = arg(False, "no multisampling, shadows or reflections: 5-7x faster frames, "
+                                   "different pixels")
+    # world model (Eq. 1) and contrastive heads
+    cnn_depth: int = arg(32, "encoder channels of the first conv layer (x1, x2, x4, x8)")
+    deter_size: int = arg(200, "GRU deterministic state h_t")
+    stoch_size: int = arg(30, "Gaussian stochastic state s_t")
+    hidden_size: int = arg(200, "RSSM hidden layer width")
+    reward_size: int = arg(400, "reward head width (two ELU layers)")
+    compat_size: int = arg(200, "compatibility embedding width of f_θ1 and f_θ2")
+    free_nats: float = arg(3.0, "KL(posterior || prior) below this is not penalised")
+    beta: float = arg(1.5, "β, weight of DSCL in Eq. 9")
+    return_window: int = arg(10, "M, rewards summed into a limited return (Eq. 10); paper 60 on cup")
+    return_bins: int = arg(60, "N, bins of the discretized limited return (Eq. 10)")
+    # behaviour (Eq. 11-14)
+    actor_size: int = arg(400, "actor width (four ELU layers)")
+    value_size: int = arg(400, "value width (three ELU layers)")
+    horizon: int = arg(15, "imagination horizon H")
+    discount: float = arg(0.99, "γ")
+    lam: float = arg(0.95, "λ of the TD(λ) return (Eq. 12)")
+    expl_noise: float = arg(0.3, "std of Gaussian noise added to actions while collecting")
+    # optimisation
+    model_lr: float = arg(6e-4, "Adam learning rate of the world model")
+    actor_lr: float = arg(8e-5, "Adam learning rate of the actor")
+    value_lr: float = arg(8e-5, "Adam learning rate of the value model")
+    grad_clip: float = arg(100.0, "gradient-norm clip per optimizer")
+    batch_size: int = arg(50, "sequences per update")
+    seq_len: int = arg(50, "steps per sequence")
+    prefill: int = arg(5000, "environment steps of random actions before training")
+    train_every: int = arg(1000, "environment steps between training phases")
+    train_steps: int = arg(100, "updates per training phase")
+    # evaluation
+    eval_every: int = arg(10_000, "environment steps between evaluations (mean action)")
+    eval_episodes: int = arg(1, "episodes per evaluation")
+
+
+def presets(name: str, task: str) -> dict:
+    """Overrides of Config for a preset; the paper preset is the dataclass itself (Sec. 4.1)."""
+    domain = task_parts(task)[0] if "_" in task else task
+    if name == "paper":
+        return {"return_window": 60} if task == "ball_in_cup_catch" else {}
+    if name == "cpu":  # learns on a 2-core CPU in about an hour (README: what it changes and why)
+        return {"return_window": 60 if task == "ball_in_cup_catch" else 10,
+                "action_repeat": PLANET_ACTION_REPEAT.get(domain, 2), "fast_render": True,
+                "batch_size": 16, "seq_len": 32, "train_every": 500, "train_steps": 50,
+                "prefill": 5000, "steps": 100_000, "eval_every": 5000, "eval_episodes": 3}
+    if name == "tiny":  # seconds per run: for tests only
+        return {"cnn_depth": 4, "deter_size": 16, "stoch_size": 4, "hidden_size": 16,
+                "reward_size": 16, "compat_size": 8, "actor_size": 16, "value_size": 16,
+                "horizon": 3, "batch_size": 3, "seq_len": 8, "prefill": 100, "steps": 300,
+                "train_every": 100, "train_steps": 2, "eval_every": 200, "eval_episodes": 1,
+                "time_limit": 100, "fast_render": True}
+    raise ValueError(f"unknown preset {name!r} (choose paper, cpu or tiny)")
+
+
+def task_parts(task: str) -> tuple[str, str]:
+    """'ball_in_cup_catch' -> ('ball_in_cup', 'catch'), using dm_control's own task list."""
+    for domain, name in all_tasks():
+        if f"{domain}_{name}" == task:
+            return domain, name
+    raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(sorted(map('_'.join, all_tasks())))}")
+
+
+def all_tasks():
+    from dm_control import suite
+    return suite.ALL_TASKS
+
+
+def validate(cfg: Config) -> None:
+    """Raise ValueError with one line for the first bad hyperparameter."""
+    task_parts(cfg.task)
+    checks = [
+        (cfg.method in ("c2rl", "cvrl"), f"--method must be c2rl or cvrl, not {cfg.method!r}"),
+        (cfg.device in ("auto", "cpu", "cuda"), f"--device must be auto, cpu or cuda, not {cfg.device!r}"),
+        (cfg.beta >= 0, f"--beta must be >= 0, got {cfg.beta}"),
+        (cfg.return_window >= 1, f"--return-window (M) must be >= 1, got {cfg.return_window}"),
+        (cfg.return_bins >= 1, f"--return-bins (N) must be >= 1, got {cfg.return_bins}"),
+        (0 < cfg.discount <= 1, f"--discount must be in (0, 1], got {cfg.discount}"),
+        (0 <= cfg.lam <= 1, f"--lam must be in [0, 1], got {cfg.lam}"),
+        (cfg.free_nats >= 0 and cfg.expl_noise >= 0 and cfg.grad_clip > 0,
+         "--free-nats and --expl-noise must be >= 0 and --grad-clip > 0"),
+        (cfg.threads >= 0, f"--threads must be >= 0, got {cfg.threads}"),
+        (cfg.image_size == 64, f"--image-size must be 64 (the encoder is built for 64x64), got {cfg.image_size}"),
+        (cfg.camera >= 0, f"--camera must be >= 0, got {cfg.camera}"),
+    ]
+    for name in ("steps", "action_repeat", "time_limit", "cnn_depth", "deter_size", "stoch_size",
+                 "hidden_size", "reward_size", "compat_size", "actor_size", "value_size", "horizon",
+                 "batch_size", "seq_len", "train_every", "train_steps", "eval_every",
+                 "eval_episodes", "model_lr", "actor_lr", "value_lr"):
+        value = getattr(cfg, name)
+        checks.append((value > 0, f"--{name.replace('_', '-')} must be positive, got {value}"))
+    checks.append((cfg.prefill >= 0, f"--prefill must be >= 0, got {cfg.prefill}"))
+    checks.append((cfg.time_limit // cfg.action_repeat >= cfg.seq_len,
+                   f"--seq-len {cfg.seq_len} is longer than an episode "
+                   f"({cfg.time_limit // cfg.action_repeat} agent steps)"))
+    for ok, message in checks:
+        if not ok:
+            raise ValueError(message)
+
+
+# --- the paper's math: pure functions -----------------------------------------------------------
+
+def limited_returns(rewards: torch.Tensor, M: int) -> torch.Tensor:
+    """Eq. 10 numerator: R_t = sum_{i=max(0, t-M+1)}^{t} r_i over the last axis; [..., T] -> [..., T]."""
+    # a sum over each window, not a difference of cumulative sums, which cancels catastrophically
+    padded = F.pad(rewards, (min(M, rewards.shape[-1]) - 1, 0))  # [..., T + M' - 1]
+    return padded.unfold(-1, min(M, rewards.shape[-1]), 1).sum(-1)  # [..., T]
+
+
+def discretize_returns(limited: torch.Tensor, r_min: float, r_max: float, n_bins: int,
+                       delta: float = 1e-6) -> torch.Tensor:
+    """Eq. 10 as written: round(R / (δ + (R_max - R_min) / N)), int64; δ keeps R_max = R_min finite.
+
+    The paper's numerator has no -R_min; we keep it as written (it shifts bin ids, not which
+    samples share a bin, except at rounding boundaries)."""
+    return torch.round(limited / (delta + (r_max - r_min) / n_bins)).long()
+
+
+def lambda_return(reward: torch.Tensor, value: torch.Tensor, bootstrap: torch.Tensor,
+                  discount, lam: float) -> torch.Tensor:
+    """Eq. 12, recursively: R_t = r_t + γ((1-λ) v(s_{t+1}) + λ R_{t+1}), R_H = v(s_H).
+
+    reward, value: [H, B] with value[t] = v(s_t); bootstrap: [B] = v(s_H); discount: float or
+    [H, B]. λ = 1 gives the discounted Monte-Carlo return plus bootstrap, λ = 0 the one-step TD
+    target."""
+    discount = torch.as_tensor(discount, dtype=reward.dtype, device=reward.device).expand_as(reward)
+    next_value = torch.cat([value[1:], bootstrap[None]], 0)  # [H, B], v(s_{t+1})
+    inputs = reward + discount * (1 - lam) * next_value  # [H, B]
+    returns, last = [], bootstrap
+    for t in reversed(range(reward.shape[0])):
+        last = inputs[t] + discount[t] * lam * last
+        returns.append(last)
+    return torch.stack(returns[::-1], 0)  # [H, B]
+
+
+def sscl_loss(logits: torch.Tensor) -> torch.Tensor:
+    """SSCL (Eq. 4 with O_t = the steps of the same sequence, Eq. 9's first term, negated).
+
+    logits: [B, T, T], logits[b, i, j] = log f_θ1(o_{b,j}, z_{b,i}). Mean over (b, i) of
+    -log softmax_j(logits[b, i])[i]: the positive is the step's own observation."""
+    B, T, _ = logits.shape
+    target = torch.arange(T, device=logits.device).repeat(B)  # [B*T]
+    return F.cross_entropy(logits.reshape(B * T, T), target)
+
+
+def dscl_loss(logits: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
+    """DSCL (Eq. 5 / Eq. 9's β term): multi-positive InfoNCE over the whole flattened batch.
+
+    logits: [N, N], logits[i, j] = log f_θ2(o_j, z_i); bins: [N] integer. Mean over i of
+    logsumexp_j logits[i, j] - logsumexp_{j: bins[j] = bins[i]} logits[i, j]; j = i is always a
+    positive, so the loss is finite and >= 0. With all-distinct bins it is plain InfoNCE (CVRL)."""
+    positive = bins[:, None] == bins[None, :]  # [N, N]
+    return (logits.logsumexp(1) - logits.masked_fill(~positive, -math.inf).logsumexp(1)).mean()
+
+
+def cvrl_loss(logits: torch.Tensor) -> torch.Tensor:
+    """CVRL's InfoNCE (Ma et al., 2020): every other observation of the batch is a negative,
+    which is DSCL with every sample in its own bin."""
+    return dscl_loss(logits, torch.arange(logits.shape[0], device=logits.device))
+
+
+def kl_normal(mean_q, std_q, mean_p, std_p) -> torch.Tensor:
+    """KL(q || p) of diagonal Gaussians, summed over the last axis."""
+    var_ratio = (std_q / std_p) ** 2
+    return 0.5 * (var_ratio + ((mean_q - mean_p) / std_p) ** 2 - 1 - var_ratio.log()).sum(-1)
+
+
+# --- networks -----------------------------------------------------------------------------------
+
+def mlp(inp: int, width: int, layers: int, out: int) -> nn.Sequential:
+    mods, size = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(size, width), nn.ELU()]
+        size = width
+    return nn.Sequential(*mods, nn.Linear(size, out))
+
+
+class Encoder(nn.Module):
+    """4 conv layers (d, 2d, 4d, 8d channels, kernel 4, stride 2, ReLU): 64x64x3 -> 32d (1024)."""
+
+    def __init__(self, depth: int):
+        super().__init__()
+        chans = [3, depth, 2 * depth, 4 * depth, 8 * depth]
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 4, 2) for a, b in zip(chans, chans[1:]))
+        self.out_size = 8 * depth * 2 * 2
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs: uint8 [..., H, W, 3] -> [..., E]. HWC frames viewed as NCHW are channels_last."""
+        lead = obs.shape[:-3]
+        x = obs.reshape(-1, *obs.shape[-3:]).permute(0, 3, 1, 2).float() / 255 - 0.5  # [n, 3, H, W]
+        for conv in self.convs:
+            x = F.relu(conv(x))
+        return x.flatten(1).reshape(*lead, self.out_size)
+
+
+class RSSM(nn.Module):
+    """Eq. 1: h_t = f(h_{t-1}, s_{t-1}, a_{t-1}) (GRU); prior p(s_t | h_t); posterior q(s_t | h_t, e_t)."""
+
+    def __init__(self, action_dim: int, embed_size: int, deter: int, stoch: int, hidden: int):
+        super().__init__()
+        self.deter, self.stoch = deter, stoch
+        self.img_in = nn.Linear(stoch + action_dim, hidden)
+        self.gru = nn.GRUCell(hidden, deter)
+        self.prior_net = nn.Sequential(nn.Linear(deter, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
+        self.post_deter = nn.Linear(deter, hidden)
+        self.post_embed = nn.Linear(embed_size, hidden, bias=False)
+        self.post_out = nn.Linear(hidden, 2 * stoch)
+
+    def initial(self, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.zeros(batch, self.deter, device=device), torch.zeros(batch, self.stoch, device=device)
+
+    @staticmethod
+    def _gaussian(stats: torch.Tensor):
+        mean, std = stats.chunk(2, -1)
+        return mean, F.softplus(std) + 0.1  # std = softplus + 0.1 (Dreamer v1)
+
+    def deter_step(self, deter, stoch, action) -> torch.Tensor:
+        return self.gru(F.elu(self.img_in(torch.cat([stoch, action], -1))), deter)  # [B, deter]
+
+    def prior(self, deter):
+        return self._gaussian(self.prior_net(deter))
+
+    def img_step(self, deter, stoch, action):
+        """One imagined step: (h_{t-1}, s_{t-1}, a_{t-1}) -> h_t, s_t ~ p(s_t | h_t)."""
+        deter = self.deter_step(deter, stoch, action)
+        mean, std = self.prior(deter)
+        return deter, mean + std * torch.randn_like(std)
+
+    def obs_step(self, deter, embed_proj):
+        """q(s_t | h_t, e_t); embed_proj = post_embed(e_t), hoisted out of the time loop."""
+        return self._gaussian(self.post_out(F.elu(self.post_deter(deter) + embed_proj)))
+
+    def observe(self, embed: torch.Tensor, action: torch.Tensor):
+        """embed [T, B, E], action [T, B, A] (action[t] led to o_t) -> posterior and prior stats.
+
+        Returns dict of [T, B, ...]: deter, stoch (posterior sample), post_mean/std, prior_mean/std."""
+        T, B = embed.shape[:2]
+        deter, stoch = self.initial(B, embed.device)  # sequences start from a zero state
+        embed_proj = self.post_embed(embed)  # [T, B, hidden]
+        deters, stochs, means, stds = [], [], [], []
+        for t in range(T):
+            deter = self.deter_step(deter, stoch, action[t])
+            mean, std = self.obs_step(deter, embed_proj[t])
+            stoch = mean + std * torch.randn_like(std)
+            deters.append(deter); stochs.append(stoch); means.append(mean); stds.append(std)
+        deter = torch.stack(deters)  # [T, B, deter]
+        prior_mean, prior_std = self.prior(deter)  # the prior needs no recurrence: one batched call
+        return {"deter": deter, "stoch": torch.stack(stochs), "post_mean": torch.stack(means),
+                "post_std": torch.stack(stds), "prior_mean": prior_mean, "prior_std": prior_std}
+
+
+class Compatibility(nn.Module):
+    """log f_θ(o, z) = g(z)ᵀ k(e(o)); g, k two dense layers with ELU (CVRL's form)."""
+
+    def __init__(self, feat: int, embed: int, size: int):
+        super().__init__()
+        self.g = mlp(feat, size, 1, size)
+        self.k = mlp(embed, size, 1, size)
+
+
+class WorldModel(nn.Module):
+    def __init__(self, cfg: Config, action_dim: int):
+        super().__init__()
+        self.encoder = Encoder(cfg.cnn_depth)
+        E, Fs = self.encoder.out_size, cfg.stoch_size + cfg.deter_size
+        self.rssm = RSSM(action_dim, E, cfg.deter_size, cfg.stoch_size, cfg.hidden_size)
+        self.reward = mlp(Fs, cfg.reward_size, 2, 1)  # p(r_t | h_t, s_t) = N(mean, 1)
+        self.f1 = Compatibility(Fs, E, cfg.compat_size)  # θ1: SSCL
+        # θ2: DSCL's own parameters (Sec. 3.1); CVRL has no DSCL
+        self.f2 = Compatibility(Fs, E, cfg.compat_size) if cfg.method == "c2rl" else None
+
+
+def sequence_logits(f: Compatibility, feat, embed) -> torch.Tensor:
+    """SSCL's logits inside each sequence: [T, B, F], [T, B, E] -> [B, T, T], [b, i, j] = g(z_bi)ᵀ k(e_bj)."""
+    return torch.einsum("ibd,jbd->bij", f.g(feat), f.k(embed))
+
+
+def batch_logits(f: Compatibility, feat, embed) -> torch.Tensor:
+    """Logits over the whole flattened batch: -> [N, N], [i, j] = g(z_i)ᵀ k(e_j), N = T·B."""
+    return f.g(feat.flatten(0, 1)) @ f.k(embed.flatten(0, 1)).T
+
+
+def features(state: dict) -> torch.Tensor:
+    return torch.cat([state["stoch"], state["deter"]], -1)  # z_t = [s_t, h_t]
+
+
+def world_model_loss(wm: WorldModel, obs, action, reward, bins, cfg: Config):
+    """Eq. 9, negated so that it is minimised, with batch-and-time means in place of the sums
+    (as CVRL and Dreamer do; the means keep β comparable across batch sizes):
+
+        L = SSCL + (-log p(r_t | z_t)) + max(KL(q || p), free nats) + β · DSCL
+
+    obs uint8 [T, B, H, W, 3], action [T, B, A], reward [T, B], bins int64 [T, B].
+    With method 'cvrl' the contrastive term is CVRL's InfoNCE over the whole batch and DSCL is off."""
+    embed = wm.encoder(obs)  # [T, B, E]
+    post = wm.rssm.observe(embed, action)
+    feat = features(post)  # [T, B, F]
+    loss_reward = 0.5 * ((wm.reward(feat).squeeze(-1) - reward) ** 2).mean() + 0.5 * math.log(2 * math.pi)
+    kl = kl_normal(post["post_mean"], post["post_std"], post["prior_mean"], post["prior_std"]).mean()
+    loss_kl = kl.clamp(min=cfg.free_nats)  # free nats: no gradient below the floor
+    metrics = {"loss_reward": loss_reward, "kl": kl, "loss_kl": loss_kl}
+    if cfg.method == "cvrl":
+        logits = batch_logits(wm.f1, feat, embed)  # [N, N]
+        metrics["loss_cvrl"] = cvrl_loss(logits)
+        loss = metrics["loss_cvrl"] + loss_reward + loss_kl
+    else:
+        metrics["loss_sscl"] = sscl_loss(sequence_logits(wm.f1, feat, embed))  # [B, T, T]
+        metrics["loss_dscl"] = dscl_loss(batch_logits(wm.f2, feat, embed), bins.reshape(-1))  # [N, N]
+        loss = metrics["loss_sscl"] + loss_reward + loss_kl + cfg.beta * metrics["loss_dscl"]
+    metrics["loss_model"] = loss
+    return loss, metrics, post
+
+
+# --- behaviour ----------------------------------------------------------------------------------
+
+class Actor(nn.Module):
+    """Eq. 11: a = tanh(μ(z) + σ(z) ε), ε ~ N(0, I); four ELU layers (Dreamer v1 scaling of μ, σ)."""
+
+    def __init__(self, feat: int, action_dim: int, size: int):
+        super().__init__()
+        self.net = mlp(feat, size, 4, 2 * action_dim)
+        self.raw_init_std = math.log(math.exp(5.0) - 1)  # softplus^-1(5): initial σ = 5
+
+    def forward(self, feat):
+        mean, std = self.net(feat).chunk(2, -1)
+        return 5 * torch.tanh(mean / 5), F.softplus(std + self.raw_init_std) + 1e-4
+
+    def sample(self, feat):
+        mean, std = self(feat)
+        return torch.tanh(mean + std * torch.randn_like(std))
+
+    def mode(self, feat):
+        return torch.tanh(self(feat)[0])
+
+
+def imagine(wm: WorldModel, actor: Actor, deter, stoch, horizon: int) -> torch.Tensor:
+    """Roll the prior forward from start states [N, ...] with actor samples -> features [H+1, N, F]."""
+    feats = [torch.cat([stoch, deter], -1)]
+    for _ in range(horizon):
+        action = actor.sample(feats[-1])
+        deter, stoch = wm.rssm.img_step(deter, stoch, action)
+        feats.append(torch.cat([stoch, deter], -1))
+    return torch.stack(feats)  # [H+1, N, F]
+
+
+def behaviour_loss(wm: WorldModel, actor: Actor, value: nn.Module, post: dict, cfg: Config):
+    """Eq. 12-14 on imagined trajectories from every posterior state.
+
+    r̂_τ = E[r | z_{τ+1}] is the reward of the transition τ -> τ+1 (the reward head predicts the
+    reward received on arriving at a state); the actor maximises the γ^τ-weighted λ-returns through
+    the dynamics (Eq. 13), the value regresses them as stop-gradient targets (Eq. 14)."""
+    # detach: imagination starts from the posterior but behaviour learning does not train the model
+    deter = post["deter"].detach().reshape(-1, cfg.deter_size)  # [N, deter]
+    stoch = post["stoch"].detach().reshape(-1, cfg.stoch_size)  # [N, stoch]
+    feat = imagine(wm, actor, deter, stoch, cfg.horizon)  # [H+1, N, F]
+    reward = wm.reward(feat[1:]).squeeze(-1)  # [H, N]
+    v = value(feat).squeeze(-1)  # [H+1, N]
+    returns = lambda_return(reward, v[:-1], v[-1], cfg.discount, cfg.lam)  # [H, N], Eq. 12
+    weight = cfg.discount ** torch.arange(cfg.horizon, device=v.device, dtype=v.dtype)[:, None]  # [H, 1]
+    actor_loss = -(weight * returns).mean()  # Eq. 13
+    # detach: the value regresses fixed targets (Eq. 14), it must not move them
+    value_loss = (weight * 0.5 * (v[:-1] - returns.detach()) ** 2).mean()
+    return actor_loss, value_loss
+
+
+# --- agent, optimisation ------------------------------------------------------------------------
+
+class Agent(nn.Module):
+    def __init__(self, cfg: Config, action_dim: int):
+        super().__init__()
+        feat = cfg.stoch_size + cfg.deter_size
+        self.wm = WorldModel(cfg, action_dim)
+        self.actor = Actor(feat, action_dim, cfg.actor_size)
+        self.value = mlp(feat, cfg.value_size, 3, 1)
+        self.action_dim = action_dim
+
+    @torch.no_grad()
+    def policy(self, obs: torch.Tensor, state, explore: bool, noise: float):
+        """One acting step: obs uint8 [H, W, 3], state (deter, stoch, prev action) -> action [A], state."""
+        deter, stoch, prev_action = state
+        embed = self.wm.encoder(obs[None])  # [1, E]
+        deter = self.wm.rssm.deter_step(deter, stoch, prev_action)
+        mean, std = self.wm.rssm.obs_step(deter, self.wm.rssm.post_embed(embed))
+        stoch = mean + std * torch.randn_like(std)
+        feat = torch.cat([stoch, deter], -1)
+        if explore:
+            action = (self.actor.sample(feat) + noise * torch.randn_like(prev_action)).clamp(-1, 1)
+        else:
+            action = self.actor.mode(feat)  # evaluation: the mean action
+        return action[0], (deter, stoch, action)
+
+    def initial_state(self, device):
+        deter, stoch = self.wm.rssm.initial(1, device)
+        return deter, stoch, torch.zeros(1, self.action_dim, device=device)
+
+
+def make_optimizers(agent: Agent, cfg: Config) -> dict:
+    return {"model": torch.optim.Adam(agent.wm.parameters(), cfg.model_lr),
+            "actor": torch.optim.Adam(agent.actor.parameters(), cfg.actor_lr),
+            "value": torch.optim.Adam(agent.value.parameters(), cfg.value_lr)}
+
+
+def _step(opt, params, grads, clip):
+    for p, g in zip(params, grads):
+        p.grad = g
+    norm = nn.utils.clip_grad_norm_(params, clip)
+    opt.step()
+    return norm
+
+
+def update_world_model(agent: Agent, opts: dict, batch: dict, cfg: Config):
+    """One Adam step on Eq. 9; returns (metrics as 0-d tensors, posterior states)."""
+    loss, metrics, post = world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"],
+                                           batch["bins"], cfg)
+    params = list(agent.wm.parameters())
+    metrics["grad_norm_model"] = _step(opts["model"], params, torch.autograd.grad(loss, params), cfg.grad_clip)
+    return {k: v.detach() for k, v in metrics.items()}, post
+
+
+def update_behaviour(agent: Agent, opts: dict, post: dict, cfg: Config) -> dict:
+    """One Adam step each for the actor (Eq. 13) and the value (Eq. 14).
+
+    autograd.grad with only the actor's (then the value's) parameters as inputs computes no
+    weight gradients for the world model or the value, so the actor loss leaves them untouched."""
+    actor_loss, value_loss = behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
+    actor_params, value_params = list(agent.actor.parameters()), list(agent.value.parameters())
+    actor_grads = torch.autograd.grad(actor_loss, actor_params, retain_graph=True)
+    value_grads = torch.autograd.grad(value_loss, value_params)
+    _step(opts["actor"], actor_params, actor_grads, cfg.grad_clip)
+    _step(opts["value"], value_params, value_grads, cfg.grad_clip)
+    return {"loss_actor": actor_loss.detach(), "loss_value": value_loss.detach()}
+
+
+def to_device(sample: dict, device) -> dict:
+    """numpy batch [B, T, ...] -> time-major tensors [T, B, ...] on device (frames stay uint8)."""
+    out = {}
+    for k, v in sample.items():
+        t = torch.from_numpy(np.ascontiguousarray(np.swapaxes(v, 0, 1)))
+        out[k] = t.to(device, non_blocking=True)
+    return out
+
+
+class ReturnRange:
+    """R_min / R_max of Eq. 10: running extremes of the limited return over every sample seen."""
+
+    def __init__(self):
+        self.low, self.high = math.inf, -math.inf
+
+    def update(self, limited: np.ndarray):
+        self.low, self.high = min(self.low, float(limited.min())), max(self.high, float(limited.max()))
+
+    def bins(self, limited: np.ndarray, n_bins: int) -> np.ndarray:
+        return discretize_returns(torch.from_numpy(limited), self.low, self.high, n_bins).numpy()
+
+
+def train_batch(agent: Agent, opts: dict, replay: "Replay", returns: ReturnRange, cfg: Config,
+                device) -> dict:
+    """Sample, bin the limited returns (Eq. 10), update the world model, then the behaviour."""
+    sample = replay.sample(cfg.batch_size, cfg.seq_len)
+    returns.update(sample["limited"])
+    sample["bins"] = returns.bins(sample.pop("limited"), cfg.return_bins)
+    batch = to_device(sample, device)
+    metrics, post = update_world_model(agent, opts, batch, cfg)
+    metrics.update(update_behaviour(agent, opts, post, cfg))
+    return metrics
+
+
+# --- replay -------------------------------------------------------------------------------------
+
+class Replay:
+    """Whole episodes in uint8, sampled as sequences from one episode each (SSCL's segments).
+
+    Each step t stores o_t, the action that led to it and the reward received on arriving; the
+    limited return (Eq. 10) is summed over the whole stored episode, so M may exceed seq_len."""
+
+    def __init__(self, rng: np.random.Generator, return_window: int):
+        self.rng, self.M = rng, return_window
+        self.episodes: list[dict] = []
+        self.steps = 0
+
+    def add(self, episode: dict):
+        episode = {k: np.asarray(v) for k, v in episode.items()}
+        episode["limited"] = limited_returns(torch.from_numpy(episode["reward"]), self.M).numpy()
+        self.episodes.append(episode)
+        self.steps += len(episode["reward"])
+
+    def sample(self, batch: int, length: int) -> dict:
+        """-> dict of [B, T, ...] numpy arrays from uniformly drawn episodes and start steps."""
+        usable = [e for e in self.episodes if len(e["reward"]) >= length]
+        if not usable:
+            raise ValueError(f"no stored episode has {length} steps")
+        out = {k: [] for k in usable[0]}
+        for i in self.rng.integers(len(usable), size=batch):
+            ep = usable[i]
+            start = self.rng.integers(len(ep["reward"]) - length + 1)
+            for k in out:
+                out[k].append(ep[k][start:start + length])
+        return {k: np.stack(v) for k, v in out.items()}
+
+    def nbytes(self) -> int:
+        return sum(v.nbytes for e in self.episodes for v in e.values())
+
+
+# --- environment --------------------------------------------------------------------------------
+
+class _QuietAbsl(logging.Filter):
+    def filter(self, record):  # MuJoCo repeats this deprecation at every model compile
+        return "settotalmass" not in record.getMessage()
+
+
+logging.getLogger("absl").addFilter(_QuietAbsl())
+
+
+class DMCEnv:
+    """dm_control task from pixels: uint8 [size, size, 3] frames, action repeat, time limit."""
+
+    def __init__(self, task: str, seed: int, action_repeat: int, time_limit: int, size: int = 64,
+                 camera: int = 0, fast_render: bool = False):
+        from dm_control import suite
+        domain, name = task_parts(task)
+        self.env = suite.load(domain, name, task_kwargs={"random": seed})
+        self.repeat, self.size, self.camera = action_repeat, size, camera
+        self.max_steps = time_limit // action_repeat  # agent steps per episode
+        spec = self.env.action_spec()
+        self.action_dim = spec.shape[0]
+        self.low, self.high = spec.minimum, spec.maximum
+        if fast_render:  # read when the GL context is made, so before the first render
+            model = self.env.physics.model
+            model.vis.quality.offsamples = 0
+            model.light_castshadow[:] = 0
+            model.mat_reflectance[:] = 0
+        self.t = 0
+
+    def render(self) -> np.ndarray:
+        frame = self.env.physics.render(self.size, self.size, camera_id=self.camera)
+        return np.ascontiguousarray(frame)  # MuJoCo's frame is a flipped view
+
+    def reset(self) -> np.ndarray:
+        self.env.reset()
+        self.t = 0
+        return self.render()
+
+    def step(self, action: np.ndarray):
+        """action in [-1, 1]^A -> (frame, summed reward, done)."""
+        action = self.low + (np.asarray(action, np.float64) + 1) / 2 * (self.high - self.low)
+        reward = 0.0
+        for _ in range(self.repeat):
+            ts = self.env.step(action)
+            reward += ts.reward or 0.0
+            if ts.last():
+                break
+        self.t += 1
+        return self.render(), reward, ts.last() or self.t >= self.max_steps
+
+
+# --- training loop ------------------------------------------------------------------------------
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+def check_finite(stacked: torch.Tensor, names: list, env_steps: int):
+    """stacked [updates, K] metrics: name the losses of the first update that went non-finite."""
+    bad = ~torch.isfinite(stacked)
+    if bad.any():
+        first = int(bad.any(1).nonzero()[0])
+        named = [n for n, b in zip(names, bad[first]) if b]
+        named = [n for n in named if n.startswith("loss_") and n != "loss_model"] or named  # the cause, not the sum
+        raise NonFiniteLoss(f"{', '.join(named)} became {stacked[first, names.index(named[0])].item()} "
+                            f"at update {first + 1} of the phase ending at env step {env_steps}; stopping")
+
+
+def seed_everything(seed: int, deterministic: bool):
+    torch.manual_seed(seed)
+    np.random.seed(seed)  # only third-party code reads the global generator; ours take their own
+    if deterministic:
+        torch.use_deterministic_algorithms(True)
+        torch.backends.cudnn.benchmark = False
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda asked for, but torch sees no CUDA device")
+    return torch.device(name)
+
+
+class Every:
+    """How many `every`-step intervals are due: 1 at the first call, then one per interval passed."""
+
+    def __init__(self, every: int):
+        self.every, self.last = every, None
+
+    def __call__(self, step: int) -> int:
+        if self.last is None:
+            self.last = step
+            return 1
+        due = (step - self.last) // self.every
+        self.last += due * self.every
+        return due
+
+
+def atomic_write(path: Path, write):
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+class Logger:
+    """metrics.jsonl rows (every row carries env_steps) and a one-line console summary."""
+
+    def __init__(self, logdir: Path, quiet: bool = False):
+        self.path = logdir / "metrics.jsonl"
+        self.quiet = quiet
+
+    def write(self, row: dict, echo=None):
+        row = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if echo and not self.quiet:
+            echo(" | ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                            for k, v in row.items()))
+
+
+def run_episode(env: DMCEnv, agent: Agent, device, explore: bool, noise: float, rng=None):
+    """One episode with the agent (or uniform random actions when rng is given) -> episode dict."""
+    obs = env.reset()
+    A = env.action_dim
+    ep = {"obs": [obs], "action": [np.zeros(A, np.float32)], "reward": [np.float32(0)]}
+    state = agent.initial_state(device)
+    done = False
+    while not done:
+        if rng is not None:
+            action = rng.uniform(-1, 1, A).astype(np.float32)
+        else:
+            action, state = agent.policy(torch.from_numpy(obs).to(device), state, explore, noise)
+            action = action.cpu().numpy()
+        obs, reward, done = env.step(action)
+        ep["obs"].append(obs); ep["action"].append(action); ep["reward"].append(np.float32(reward))
+    return {"obs": np.stack(ep["obs"]), "action": np.stack(ep["action"]).astype(np.float32),
+            "reward": np.asarray(ep["reward"], np.float32)}
+
+
+def synthetic_batch(cfg: Config, action_dim: int, device) -> dict:
+    T, B, S = cfg.seq_len, cfg.batch_size, cfg.image_size
+    return {"obs": torch.randint(0, 256, (T, B, S, S, 3), dtype=torch.uint8, device=device),
+            "action": torch.rand(T, B, action_dim, device=device) * 2 - 1,
+            "reward": torch.rand(T, B, device=device),
+            "bins": torch.randint(0, cfg.return_bins, (T, B), device=device)}
+
+
+def time_update(agent: Agent, cfg: Config, device, repeats: int = 1) -> tuple[float, float]:
+    """Seconds of one world-model and one behaviour update on a synthetic batch; restores every
+    parameter and RNG afterwards, so a timed run trains exactly like an untimed one."""
+    saved = copy.deepcopy(agent.state_dict())
+    opts = make_optimizers(agent, cfg)
+    wm_s, beh_s = [], []
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        batch = synthetic_batch(cfg, agent.action_dim, device)
+        for _ in range(repeats + 1):  # the first is warm-up
+            t0 = time.perf_counter()
+            _, post = update_world_model(agent, opts, batch, cfg)
+            sync(device); t1 = time.perf_counter()
+            update_behaviour(agent, opts, post, cfg)
+            sync(device); t2 = time.perf_counter()
+            wm_s.append(t1 - t0); beh_s.append(t2 - t1)
+    agent.load_state_dict(saved)
+    return float(np.median(wm_s[1:])), float(np.median(beh_s[1:]))
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def default_logdir(cfg: Config) -> Path:
+    return Path("runs") / f"{cfg.task}__{cfg.method}__seed{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def train(cfg: Config, quiet: bool = False) -> dict:
+    """Train C2RL per cfg; returns a summary (final eval return, steps, seconds, logdir)."""
+    from tqdm import tqdm
+
+    validate(cfg)
+    device = resolve_device(cfg.device)
+    torch.set_num_threads(cfg.threads or os.cpu_count())
+    seed_everything(cfg.seed, cfg.deterministic)
+    logdir = Path(cfg.logdir) if cfg.logdir else default_logdir(cfg)
+    logdir.mkdir(parents=True, exist_ok=True)
+    (logdir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
+    log = Logger(logdir, quiet)
+
+    env = DMCEnv(cfg.task, cfg.seed, cfg.action_repeat, cfg.time_limit, cfg.image_size, cfg.camera, cfg.fast_render)
+    eval_env = DMCEnv(cfg.task, cfg.seed + 10_000, cfg.action_repeat, cfg.time_limit, cfg.image_size,
+                      cfg.camera, cfg.fast_render)
+    agent = Agent(cfg, env.action_dim).to(device)
+    opts = make_optimizers(agent, cfg)
+    replay = Replay(np.random.default_rng(cfg.seed), cfg.return_window)
+    explore_rng = np.random.default_rng(cfg.seed + 1)
+    returns = ReturnRange()
+
+    # ETA from one measured update and the measured frame time
+    t0 = time.perf_counter()
+    env.reset(); [env.step(np.zeros(env.action_dim)) for _ in range(5)]
+    step_s = (time.perf_counter() - t0) / 6
+    wm_s, beh_s = time_update(agent, cfg, device)
+    n_updates = max(0, cfg.steps - cfg.prefill) // cfg.train_every * cfg.train_steps + cfg.train_steps
+    eta = n_updates * (wm_s + beh_s) + (cfg.steps + cfg.steps // cfg.eval_every * cfg.eval_episodes
+                                        * cfg.time_limit) / cfg.action_repeat * step_s
+    say = (lambda *a: None) if quiet else print
+    say(f"c2rl: task {cfg.task} | method {cfg.method} | device {device} | preset {cfg.preset} | "
+        f"{cfg.steps} env steps | update {wm_s + beh_s:.2f} s | frame {1000 * step_s:.1f} ms | "
+        f"ETA {eta / 3600:.1f} h | logdir {logdir}")
+
+    should_train, should_eval = Every(cfg.train_every), Every(cfg.eval_every)
+    env_steps, start, last_return, eval_return = 0, time.perf_counter(), float("nan"), float("nan")
+    bar = tqdm(total=cfg.steps, unit="step", disable=quiet, dynamic_ncols=True)
+    while env_steps < cfg.steps:
+        if should_eval(env_steps):
+            eval_return = float(np.mean([run_episode(eval_env, agent, device, False, 0)["reward"].sum()
+                                         for _ in range(cfg.eval_episodes)]))
+            log.write({"env_steps": env_steps, "eval_return": eval_return,
+                       "wall_s": time.perf_counter() - start}, bar.write)
+        random_phase = env_steps < cfg.prefill
+        ep = run_episode(env, agent, device, True, cfg.expl_noise, explore_rng if random_phase else None)
+        replay.add(ep)
+        n = (len(ep["reward"]) - 1) * cfg.action_repeat
+        env_steps += n
+        bar.update(n)
+        last_return = float(ep["reward"].sum())
+        log.write({"env_steps": env_steps, "train_return": last_return})
+        bar.set_postfix(ret=f"{last_return:.1f}", fps=f"{env_steps / (time.perf_counter() - start):.0f}")
+        if env_steps >= cfg.prefill:
+            phases = should_train(env_steps)  # every train_every env steps, train_steps updates
+            if phases:
+                metrics = [train_batch(agent, opts, replay, returns, cfg, device)
+                           for _ in range(phases * cfg.train_steps)]
+                stacked = torch.stack([torch.stack(list(m.values())) for m in metrics]).cpu()  # [U, K]
+                check_finite(stacked, list(metrics[0]), env_steps)
+                row = dict(zip(metrics[0], stacked.mean(0).tolist()))  # one host sync per phase
+                log.write({"env_steps": env_steps, **row, "r_min": returns.low, "r_max": returns.high,
+                           "fps": env_steps / (time.perf_counter() - start)})
+    eval_return = float(np.mean([run_episode(eval_env, agent, device, False, 0)["reward"].sum()
+                                 for _ in range(cfg.eval_episodes)]))
+    log.write({"env_steps": env_steps, "eval_return": eval_return,
+               "wall_s": time.perf_counter() - start}, bar.write)
+    bar.close()
+    ckpt = {"agent": agent.state_dict(), "optimizers": {k: o.state_dict() for k, o in opts.items()},
+            "config": dataclasses.asdict(cfg), "env_steps": env_steps,
+            "return_range": (returns.low, returns.high)}
+    (logdir / "checkpoints").mkdir(exist_ok=True)
+    atomic_write(logdir / "checkpoints" / "latest.pt", lambda p: torch.save(ckpt, p))
+    return {"eval_return": eval_return, "env_steps": env_steps, "logdir": str(logdir),
+            "seconds": time.perf_counter() - start}
+
+
+# --- CLI ----------------------------------------------------------------------------------------
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage block: the valid task list alone is long
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(
+        description="C2RL: Constrained Contrastive RL from dm_control pixels. Defaults are the "
+                    "paper preset; --preset cpu|tiny changes several at once, explicit flags win.",
+        argument_default=argparse.SUPPRESS)
+    for f in dataclasses.fields(Config):
+        flag = "--" + f.name.replace("_", "-")
+        kind = {"bool": bool, "int": int, "float": float, "str": str}[f.type if isinstance(f.type, str) else f.type.__name__]
+        if kind is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=f.metadata["help"])
+        else:
+            parser.add_argument(flag, type=kind, help=f"{f.metadata['help']} (paper: {f.default})",
+                                metavar=f.name.upper() if kind is not str else "NAME")
+    return parser
+
+
+def parse_config(argv=None) -> Config:
+    """argv -> validated Config (preset first, then explicit flags); exits 2 on bad input."""
+    parser = build_parser()
+    given = vars(parser.parse_args(argv))
+    try:
+        base = presets(given.get("preset", "paper"), given.get("task", Config.task))
+        cfg = Config(**{**base, **given})
+        validate(cfg)
+    except ValueError as e:
+        parser.error(str(e))
+    return cfg
+
+
+def main(argv=None) -> int:
+    cfg = parse_config(argv)
+    try:
+        summary = train(cfg)
+    except NonFiniteLoss as e:
+        print(f"c2rl: error: {e}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print("c2rl: interrupted", file=sys.stderr)
+        return 130
+    print(f"c2rl: done | eval_return {summary['eval_return']:.1f} | {summary['env_steps']} env steps | "
+          f"{summary['seconds'] / 60:.1f} min | {summary['logdir']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,540 @@
+"""The correctness spec of c2rl.py: every equation against a slow float64 oracle, the structure
+the paper requires of the model, and small real runs of the loop.
+
+Tests are named after the equation they check (test_eq10_..., test_eq12_...)."""
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+import c2rl
+
+settings.register_profile("ci", derandomize=True, max_examples=40, deadline=None, print_blob=True)
+settings.register_profile("dev", max_examples=300, deadline=None)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+torch.set_num_threads(2)
+
+HERE = Path(__file__).parent
+floats = st.floats(-10, 10, allow_nan=False, width=32)
+
+
+def tensor(values, dtype=torch.float64):
+    return torch.tensor(values, dtype=dtype)
+
+
+def tiny_cfg(tmp_path, **kw) -> c2rl.Config:
+    base = c2rl.presets("tiny", kw.get("task", "reacher_easy"))
+    return c2rl.Config(**{**base, "preset": "tiny", "logdir": str(tmp_path / "run"), "threads": 2, **kw})
+
+
+def read_metrics(logdir) -> list[dict]:
+    return [json.loads(line) for line in (Path(logdir) / "metrics.jsonl").read_text().splitlines()]
+
+
+# --- Eq. 10: limited returns and their bins -----------------------------------------------------
+
+@given(st.lists(floats, min_size=1, max_size=40), st.integers(1, 50))
+def test_eq10_limited_returns_is_the_windowed_sum(rewards, M):
+    out = c2rl.limited_returns(tensor(rewards), M)
+    oracle = [sum(rewards[max(0, t - M + 1): t + 1]) for t in range(len(rewards))]
+    np.testing.assert_allclose(out.numpy(), oracle, atol=1e-9)
+
+
+@given(st.lists(floats, min_size=1, max_size=20))
+def test_eq10_window_of_one_is_the_reward_itself(rewards):
+    r = tensor(rewards)
+    assert torch.equal(c2rl.limited_returns(r, 1), r)
+    # so M = 1 bins the plain rewards
+    assert torch.equal(c2rl.discretize_returns(c2rl.limited_returns(r, 1), -10, 10, 7),
+                       c2rl.discretize_returns(r, -10, 10, 7))
+
+
+@given(st.integers(1, 4), st.integers(1, 12), st.integers(1, 20), st.integers(0, 2**31 - 1))
+def test_eq10_limited_returns_acts_on_the_last_axis_only(B, T, M, seed):
+    r = torch.randn(B, 3, T, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    out = c2rl.limited_returns(r, M)
+    for b in range(B):
+        for k in range(3):
+            torch.testing.assert_close(out[b, k], c2rl.limited_returns(r[b, k], M))
+
+
+@given(st.lists(floats, min_size=2, max_size=30), floats, st.floats(0, 20), st.integers(1, 100))
+def test_eq10_bins_are_monotone_in_the_limited_return(values, r_min, width, n_bins):
+    limited = torch.sort(tensor(values)).values
+    bins = c2rl.discretize_returns(limited, r_min, r_min + width, n_bins)
+    assert bins.dtype == torch.int64
+    assert (bins[1:] >= bins[:-1]).all()
+
+
+@given(st.lists(floats, min_size=1, max_size=30), floats, st.integers(1, 100))
+def test_eq10_bins_are_finite_when_r_max_equals_r_min(values, r, n_bins):
+    bins = c2rl.discretize_returns(tensor(values), r, r, n_bins)
+    expected = [round(v / 1e-6) for v in values]  # δ alone is the denominator
+    assert bins.tolist() == expected
+
+
+@given(st.lists(floats, min_size=1, max_size=30), floats, st.floats(0.01, 20), st.integers(1, 100))
+def test_eq10_bins_follow_the_formula_as_written(values, r_min, width, n_bins):
+    r_max = r_min + width
+    bins = c2rl.discretize_returns(tensor(values), r_min, r_max, n_bins)
+    expected = [round(v / (1e-6 + (r_max - r_min) / n_bins)) for v in values]  # no -R_min
+    assert bins.tolist() == expected
+
+
+def test_eq10_replay_sums_over_the_whole_episode_so_M_may_exceed_the_chunk():
+    rng = np.random.default_rng(0)
+    replay = c2rl.Replay(rng, return_window=60)
+    reward = np.arange(200, dtype=np.float32)
+    replay.add({"obs": np.zeros((200, 64, 64, 3), np.uint8), "action": np.zeros((200, 2), np.float32),
+                "reward": reward})
+    sample = replay.sample(8, 50)
+    for seq_reward, seq_limited in zip(sample["reward"], sample["limited"]):
+        t0 = int(seq_reward[0])  # the reward is the step index here
+        expected = [reward[max(0, t - 59): t + 1].sum() for t in range(t0, t0 + 50)]
+        np.testing.assert_allclose(seq_limited, expected)
+
+
+def test_eq10_return_range_is_the_running_extreme_of_every_sample_seen():
+    rr = c2rl.ReturnRange()
+    rr.update(np.array([1.0, 3.0]))
+    rr.update(np.array([2.0, -1.0]))
+    rr.update(np.array([0.5]))
+    assert (rr.low, rr.high) == (-1.0, 3.0)
+
+
+# --- Eq. 12: TD(λ) returns ----------------------------------------------------------------------
+
+def nstep_oracle(reward, value, bootstrap, gamma, lam):
+    """Eq. 12 literally: V_λ(s_τ) = (1-λ) Σ_{n=1}^{K-1} λ^{n-1} V^n + λ^{K-1} V^K, K = H - τ."""
+    H = len(reward)
+    v = list(value) + [bootstrap]
+
+    def V_n(t, n):  # n-step return from t, bootstrapped with v(s_{t+n})
+        return sum(gamma ** k * reward[t + k] for k in range(n)) + gamma ** n * v[t + n]
+
+    out = []
+    for t in range(H):
+        K = H - t
+        out.append((1 - lam) * sum(lam ** (n - 1) * V_n(t, n) for n in range(1, K)) + lam ** (K - 1) * V_n(t, K))
+    return out
+
+
+@st.composite
+def trajectories(draw):
+    H = draw(st.integers(1, 12))
+    reward = draw(st.lists(floats, min_size=H, max_size=H))
+    value = draw(st.lists(floats, min_size=H, max_size=H))
+    return reward, value, draw(floats)
+
+
+@given(trajectories(), st.floats(0.5, 1.0), st.floats(0.0, 1.0))
+def test_eq12_lambda_return_equals_the_weighted_sum_of_n_step_returns(traj, gamma, lam):
+    reward, value, boot = traj
+    out = c2rl.lambda_return(tensor(reward)[:, None], tensor(value)[:, None], tensor([boot]), gamma, lam)
+    np.testing.assert_allclose(out[:, 0].numpy(), nstep_oracle(reward, value, boot, gamma, lam),
+                               rtol=1e-9, atol=1e-7)
+
+
+@given(trajectories(), st.floats(0.5, 1.0))
+def test_eq12_lambda_one_is_the_discounted_monte_carlo_return_plus_bootstrap(traj, gamma):
+    reward, value, boot = traj
+    H = len(reward)
+    out = c2rl.lambda_return(tensor(reward)[:, None], tensor(value)[:, None], tensor([boot]), gamma, 1.0)
+    mc = [sum(gamma ** (k - t) * reward[k] for k in range(t, H)) + gamma ** (H - t) * boot for t in range(H)]
+    np.testing.assert_allclose(out[:, 0].numpy(), mc, rtol=1e-9, atol=1e-7)
+
+
+@given(trajectories(), st.floats(0.5, 1.0))
+def test_eq12_lambda_zero_is_the_one_step_td_target(traj, gamma):
+    reward, value, boot = traj
+    out = c2rl.lambda_return(tensor(reward)[:, None], tensor(value)[:, None], tensor([boot]), gamma, 0.0)
+    next_v = value[1:] + [boot]
+    np.testing.assert_allclose(out[:, 0].numpy(), [r + gamma * v for r, v in zip(reward, next_v)],
+                               rtol=1e-9, atol=1e-7)
+
+
+@given(st.integers(1, 10), st.integers(1, 5), st.floats(0.5, 1.0), st.floats(0, 1), st.integers(0, 2**31 - 1))
+def test_eq12_a_discount_tensor_matches_the_float_and_each_column_is_independent(H, B, gamma, lam, seed):
+    g = torch.Generator().manual_seed(seed)
+    reward, value = torch.randn(H, B, generator=g, dtype=torch.float64), torch.randn(H, B, generator=g, dtype=torch.float64)
+    boot = torch.randn(B, generator=g, dtype=torch.float64)
+    out = c2rl.lambda_return(reward, value, boot, gamma, lam)
+    torch.testing.assert_close(out, c2rl.lambda_return(reward, value, boot, torch.full((H, B), gamma, dtype=torch.float64), lam))
+    for b in range(B):
+        torch.testing.assert_close(out[:, b], c2rl.lambda_return(reward[:, b:b + 1], value[:, b:b + 1], boot[b:b + 1], gamma, lam)[:, 0])
+
+
+# --- Eq. 4 / 9: SSCL ----------------------------------------------------------------------------
+
+@st.composite
+def sequence_logits(draw):
+    B, T = draw(st.integers(1, 4)), draw(st.integers(1, 8))
+    seed = draw(st.integers(0, 2**31 - 1))
+    scale = draw(st.floats(0.1, 20))
+    return scale * torch.randn(B, T, T, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+
+
+def sscl_oracle(logits):
+    B, T, _ = logits.shape
+    total = 0.0
+    for b in range(B):
+        for i in range(T):
+            row = logits[b, i].tolist()
+            total += -(row[i] - math.log(sum(math.exp(x) for x in row)))
+    return total / (B * T)
+
+
+@given(sequence_logits())
+def test_eq9_sscl_is_the_mean_negative_log_softmax_of_the_own_observation(logits):
+    assert c2rl.sscl_loss(logits).item() == pytest.approx(sscl_oracle(logits), rel=1e-9, abs=1e-9)
+    assert c2rl.sscl_loss(logits).item() >= 0
+
+
+@given(st.integers(1, 4), st.integers(1, 10), floats)
+def test_eq9_sscl_of_equal_logits_is_log_T(B, T, c):
+    assert c2rl.sscl_loss(torch.full((B, T, T), c, dtype=torch.float64)).item() == pytest.approx(math.log(T), abs=1e-9)
+
+
+@given(sequence_logits(), st.integers(0, 2**31 - 1))
+def test_eq9_sscl_ignores_a_constant_added_to_a_row(logits, seed):
+    shift = 50 * torch.randn(*logits.shape[:2], 1, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    assert c2rl.sscl_loss(logits + shift).item() == pytest.approx(c2rl.sscl_loss(logits).item(), rel=1e-9, abs=1e-9)
+
+
+@given(sequence_logits(), st.integers(0, 2**31 - 1))
+def test_eq9_sscl_of_one_sequence_ignores_every_other_sequence(logits, seed):
+    B = logits.shape[0]
+    per_seq = [c2rl.sscl_loss(logits[b:b + 1]).item() for b in range(B)]
+    assert c2rl.sscl_loss(logits).item() == pytest.approx(sum(per_seq) / B, rel=1e-9)
+    other = logits.clone()
+    other[1:] = torch.randn(*other[1:].shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    assert c2rl.sscl_loss(other[:1]).item() == per_seq[0]
+
+
+def test_eq9_sscl_logits_pair_latents_and_embeddings_inside_each_sequence():
+    torch.manual_seed(0)
+    f = c2rl.Compatibility(5, 7, 3).double()
+    feat, embed = torch.randn(4, 2, 5, dtype=torch.float64), torch.randn(4, 2, 7, dtype=torch.float64)  # [T, B, .]
+    logits = c2rl.sequence_logits(f, feat, embed)
+    assert logits.shape == (2, 4, 4)
+    for b in range(2):
+        for i in range(4):
+            for j in range(4):
+                assert logits[b, i, j].item() == pytest.approx((f.g(feat[i, b]) @ f.k(embed[j, b])).item())
+    flat = c2rl.batch_logits(f, feat, embed)  # [N, N] over N = T·B, time-major flattening
+    assert flat.shape == (8, 8)
+    assert flat[1 * 2 + 0, 3 * 2 + 1].item() == pytest.approx((f.g(feat[1, 0]) @ f.k(embed[3, 1])).item())
+
+
+# --- Eq. 5 / 9: DSCL ----------------------------------------------------------------------------
+
+@st.composite
+def batch_logits_and_bins(draw):
+    N = draw(st.integers(1, 12))
+    seed = draw(st.integers(0, 2**31 - 1))
+    scale = draw(st.floats(0.1, 20))
+    bins = draw(st.lists(st.integers(-3, 3), min_size=N, max_size=N))
+    logits = scale * torch.randn(N, N, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    return logits, torch.tensor(bins)
+
+
+def dscl_oracle(logits, bins):
+    N = len(bins)
+    total = 0.0
+    for i in range(N):
+        row = logits[i].tolist()
+        every = math.log(sum(math.exp(x) for x in row))
+        pos = math.log(sum(math.exp(row[j]) for j in range(N) if bins[j] == bins[i]))
+        total += every - pos
+    return total / N
+
+
+@given(batch_logits_and_bins())
+def test_eq9_dscl_matches_the_multi_positive_infonce_oracle_and_is_non_negative(lb):
+    logits, bins = lb
+    loss = c2rl.dscl_loss(logits, bins).item()
+    assert loss == pytest.approx(dscl_oracle(logits, bins.tolist()), rel=1e-9, abs=1e-9)
+    assert loss >= -1e-12
+
+
+@given(batch_logits_and_bins(), st.integers(-5, 5))
+def test_eq9_dscl_is_zero_with_one_bin(lb, b):
+    logits, bins = lb
+    assert c2rl.dscl_loss(logits, torch.full_like(bins, b)).item() == pytest.approx(0.0, abs=1e-12)
+
+
+@given(batch_logits_and_bins())
+def test_eq9_dscl_with_distinct_bins_is_plain_infonce(lb):
+    logits, _ = lb
+    N = logits.shape[0]
+    infonce = torch.nn.functional.cross_entropy(logits, torch.arange(N))
+    assert c2rl.dscl_loss(logits, torch.arange(N) * 7 - 3).item() == pytest.approx(infonce.item(), rel=1e-9, abs=1e-9)
+    assert c2rl.cvrl_loss(logits).item() == pytest.approx(infonce.item(), rel=1e-9, abs=1e-9)
+
+
+@given(batch_logits_and_bins(), st.permutations(list(range(-3, 4))))
+def test_eq9_dscl_ignores_a_relabelling_of_bins(lb, perm):
+    logits, bins = lb
+    relabelled = torch.tensor([perm[b + 3] * 10 for b in bins.tolist()])
+    assert c2rl.dscl_loss(logits, relabelled).item() == pytest.approx(c2rl.dscl_loss(logits, bins).item(), rel=1e-12, abs=1e-12)
+
+
+@given(batch_logits_and_bins(), st.data())
+def test_eq9_dscl_never_increases_when_a_negative_becomes_a_positive(lb, data):
+    logits, bins = lb
+    labels = sorted(set(bins.tolist()))
+    if len(labels) < 2:
+        return
+    a, b = data.draw(st.sampled_from(labels)), data.draw(st.sampled_from(labels))
+    merged = torch.where(bins == b, torch.tensor(a), bins)  # every b-b negative pair now a positive
+    assert c2rl.dscl_loss(logits, merged).item() <= c2rl.dscl_loss(logits, bins).item() + 1e-12
+
+
+def test_eq9_dscl_stays_finite_for_extreme_logits_since_the_anchor_is_its_own_positive():
+    logits = torch.tensor([[-1e4, 1e4], [1e4, -1e4]])
+    loss = c2rl.dscl_loss(logits, torch.tensor([0, 1]))
+    assert torch.isfinite(loss) and loss.item() == pytest.approx(2e4)
+
+
+# --- the model's structure ----------------------------------------------------------------------
+
+def small_agent(seed=0, method="c2rl", **kw):
+    cfg = c2rl.Config(**{**c2rl.presets("tiny", "reacher_easy"), "method": method, **kw})
+    torch.manual_seed(seed)
+    return c2rl.Agent(cfg, action_dim=2), cfg
+
+
+def small_batch(cfg, seed=0):
+    torch.manual_seed(seed)
+    return c2rl.synthetic_batch(cfg, 2, torch.device("cpu"))
+
+
+def test_eq1_posterior_at_t_depends_on_no_observation_after_t():
+    agent, cfg = small_agent()
+    T = 6
+    embed = torch.randn(T, 3, agent.wm.encoder.out_size, requires_grad=True)
+    action = torch.randn(T, 3, 2)
+    post = agent.wm.rssm.observe(embed, action)
+    for t in range(T):
+        (grad,) = torch.autograd.grad(post["post_mean"][t].sum() + post["stoch"][t].sum(), embed, retain_graph=True)
+        assert grad[t + 1:].abs().max().item() == 0 if t + 1 < T else True
+        assert grad[: t + 1].abs().sum(dim=(1, 2)).min().item() > 0  # and on every step up to t
+
+
+def test_eq1_encoder_maps_64x64_frames_to_1024_at_paper_size():
+    enc = c2rl.Encoder(32)
+    assert enc(torch.zeros(2, 3, 64, 64, 3, dtype=torch.uint8)).shape == (2, 3, 1024)
+
+
+def test_eq9_world_model_loss_is_sscl_plus_reward_nll_plus_clamped_kl_plus_beta_dscl():
+    agent, cfg = small_agent(beta=0.7)
+    batch = small_batch(cfg)
+    torch.manual_seed(1)
+    loss, m, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
+    expected = m["loss_sscl"] + m["loss_reward"] + torch.clamp(m["kl"], min=cfg.free_nats) + 0.7 * m["loss_dscl"]
+    torch.testing.assert_close(loss, expected)
+    mean = agent.wm.reward(c2rl.features(post)).squeeze(-1)
+    nll = -torch.distributions.Normal(mean, 1.0).log_prob(batch["reward"]).mean()
+    torch.testing.assert_close(m["loss_reward"], nll)
+
+
+def test_eq9_kl_below_free_nats_gives_no_gradient():
+    agent, cfg = small_agent(free_nats=1e6)
+    batch = small_batch(cfg)
+    _, m, _ = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
+    prior_params = list(agent.wm.rssm.prior_net.parameters())
+    grads = torch.autograd.grad(m["loss_kl"], prior_params, allow_unused=True)
+    assert all(g is None or g.abs().max() == 0 for g in grads)
+
+
+def test_eq9_f_theta1_and_f_theta2_share_no_parameters():
+    agent, _ = small_agent()
+    p1 = {p.data_ptr() for p in agent.wm.f1.parameters()}
+    p2 = {p.data_ptr() for p in agent.wm.f2.parameters()}
+    assert p1 and p2 and not p1 & p2
+
+
+def test_eq9_dscl_gradient_reaches_theta2_and_the_encoder_but_not_theta1():
+    agent, cfg = small_agent()
+    batch = small_batch(cfg)
+    _, m, _ = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"],
+                                    torch.randint(0, 3, batch["bins"].shape), cfg)
+    params = {"f2": list(agent.wm.f2.parameters()), "encoder": list(agent.wm.encoder.parameters()),
+              "f1": list(agent.wm.f1.parameters())}
+    grads = {k: torch.autograd.grad(m["loss_dscl"], v, retain_graph=True, allow_unused=True) for k, v in params.items()}
+    assert all(g is not None and g.abs().sum() > 0 for g in grads["f2"])
+    assert all(g is not None and g.abs().sum() > 0 for g in grads["encoder"])
+    assert all(g is None for g in grads["f1"])
+
+
+def test_eq9_cvrl_uses_one_infonce_over_the_whole_batch_with_theta1():
+    agent, cfg = small_agent(method="cvrl")
+    batch = small_batch(cfg)
+    torch.manual_seed(3)
+    loss, m, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
+    assert "loss_dscl" not in m and "loss_sscl" not in m
+    embed = agent.wm.encoder(batch["obs"])
+    logits = c2rl.batch_logits(agent.wm.f1, c2rl.features(post), embed)
+    N = logits.shape[0]
+    torch.testing.assert_close(m["loss_cvrl"], c2rl.dscl_loss(logits, torch.arange(N)))
+    torch.testing.assert_close(loss, m["loss_cvrl"] + m["loss_reward"] + m["loss_kl"])
+
+
+def test_eq11_actor_samples_lie_in_the_action_box_and_the_mode_is_tanh_of_the_mean():
+    agent, cfg = small_agent()
+    feat = 3 * torch.randn(100, cfg.stoch_size + cfg.deter_size)
+    a = agent.actor.sample(feat)
+    assert a.shape == (100, 2) and (a.abs() <= 1).all()
+    torch.testing.assert_close(agent.actor.mode(feat), torch.tanh(agent.actor(feat)[0]))
+
+
+def test_eq13_actor_loss_leaves_world_model_gradients_and_weights_untouched():
+    agent, cfg = small_agent()
+    opts = c2rl.make_optimizers(agent, cfg)
+    batch = small_batch(cfg)
+    _, post = c2rl.update_world_model(agent, opts, batch, cfg)
+    for p in agent.wm.parameters():
+        p.grad = None
+    before = {k: v.clone() for k, v in agent.wm.state_dict().items()}
+    actor_before = [p.clone() for p in agent.actor.parameters()]
+    c2rl.update_behaviour(agent, opts, post, cfg)
+    assert all(p.grad is None for p in agent.wm.parameters())
+    assert all(torch.equal(v, agent.wm.state_dict()[k]) for k, v in before.items())
+    assert any(not torch.equal(a, b) for a, b in zip(actor_before, agent.actor.parameters()))
+
+
+def test_eq13_actor_gradient_flows_through_the_learned_dynamics():
+    agent, cfg = small_agent()
+    batch = small_batch(cfg)
+    _, _, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
+    actor_loss, value_loss = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
+    grads = torch.autograd.grad(actor_loss, list(agent.actor.parameters()), retain_graph=True)
+    assert sum(g.abs().sum() for g in grads) > 0
+    # Eq. 14 regresses stop-gradient targets: nothing of the value loss reaches the reward head
+    grads = torch.autograd.grad(value_loss, list(agent.wm.reward.parameters()), allow_unused=True)
+    assert all(g is None for g in grads)
+
+
+def test_eq13_the_actor_step_uses_the_actor_loss_alone():
+    agent, cfg = small_agent()
+    batch = small_batch(cfg)
+    _, _, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
+    post = {k: v.detach() for k, v in post.items()}
+    twin = c2rl.copy.deepcopy(agent)
+    torch.manual_seed(5)
+    c2rl.update_behaviour(agent, c2rl.make_optimizers(agent, cfg), post, cfg)
+    torch.manual_seed(5)
+    actor_loss, _ = c2rl.behaviour_loss(twin.wm, twin.actor, twin.value, post, cfg)
+    twin.actor.zero_grad()
+    actor_loss.backward()
+    torch.nn.utils.clip_grad_norm_(twin.actor.parameters(), cfg.grad_clip)
+    torch.optim.Adam(twin.actor.parameters(), cfg.actor_lr).step()
+    for a, b in zip(agent.actor.parameters(), twin.actor.parameters()):
+        torch.testing.assert_close(a, b)
+
+
+# --- replay, scheduling -------------------------------------------------------------------------
+
+def test_replay_sequences_come_from_one_episode_and_frames_stay_uint8():
+    replay = c2rl.Replay(np.random.default_rng(0), 3)
+    for e in range(3):
+        L = 30 + e
+        replay.add({"obs": np.full((L, 64, 64, 3), e, np.uint8), "action": np.zeros((L, 1), np.float32),
+                    "reward": (np.arange(L) + 1000 * e).astype(np.float32)})
+    s = replay.sample(16, 10)
+    assert s["obs"].dtype == np.uint8 and s["obs"].shape == (16, 10, 64, 64, 3)
+    for obs, reward in zip(s["obs"], s["reward"]):
+        episode = obs[0, 0, 0, 0]
+        assert (obs == episode).all() and (np.diff(reward) == 1).all() and reward[0] // 1000 == episode
+    raw = sum(e["obs"].nbytes for e in replay.episodes)
+    assert replay.nbytes() <= 1.05 * raw
+
+
+def test_replay_draws_are_reproducible_from_its_generator():
+    def draw(seed):
+        replay = c2rl.Replay(np.random.default_rng(seed), 3)
+        replay.add({"obs": np.zeros((40, 64, 64, 3), np.uint8), "action": np.zeros((40, 1), np.float32),
+                    "reward": np.arange(40, dtype=np.float32)})
+        return replay.sample(5, 8)["reward"]
+    assert np.array_equal(draw(1), draw(1)) and not np.array_equal(draw(1), draw(2))
+
+
+def test_every_counts_due_intervals():
+    every = c2rl.Every(500)
+    assert [every(s) for s in (0, 400, 1000, 1200, 2600)] == [1, 0, 2, 0, 3]
+
+
+# --- config and CLI -----------------------------------------------------------------------------
+
+def test_presets_override_and_explicit_flags_win():
+    cfg = c2rl.parse_config(["--preset", "tiny", "--batch-size", "5"])
+    assert cfg.batch_size == 5 and cfg.seq_len == c2rl.presets("tiny", "reacher_easy")["seq_len"]
+    assert c2rl.parse_config([]).batch_size == 50
+    assert c2rl.parse_config(["--task", "ball_in_cup_catch"]).return_window == 60  # Sec. 4.1
+    assert c2rl.parse_config(["--task", "walker_walk"]).return_window == 10
+    assert c2rl.parse_config(["--preset", "cpu", "--task", "cartpole_swingup"]).action_repeat == 8
+
+
+def test_every_field_is_documented_in_help(capsys):
+    with pytest.raises(SystemExit):
+        c2rl.parse_config(["--help"])
+    out = capsys.readouterr().out
+    for f in c2rl.dataclasses.fields(c2rl.Config):
+        assert "--" + f.name.replace("_", "-") in out
+
+
+@pytest.mark.parametrize("argv", [["--task", "nonexistent"], ["--beta", "-1"], ["--return-window", "0"],
+                                  ["--return-bins", "0"], ["--batch-size", "0"], ["--preset", "huge"],
+                                  ["--deter-size", "-3"], ["--device", "tpu"]])
+def test_bad_input_exits_2_with_one_line(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        c2rl.parse_config(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "error" in err
+
+
+def test_cli_unknown_task_names_valid_tasks_without_traceback():
+    r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--task", "nonexistent"], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "reacher_easy" in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+# --- small real runs ----------------------------------------------------------------------------
+
+def test_tiny_training_run_on_dm_control_logs_finite_losses_and_an_evaluation(tmp_path):
+    cfg = tiny_cfg(tmp_path)
+    summary = c2rl.train(cfg, quiet=True)
+    rows = read_metrics(cfg.logdir)
+    assert all("env_steps" in r for r in rows)
+    losses = [r for r in rows if "loss_sscl" in r]
+    assert losses, "no training row"
+    for r in losses:
+        for k in ("loss_sscl", "loss_dscl", "loss_kl", "loss_reward", "loss_actor", "loss_value"):
+            assert math.isfinite(r[k])
+    evals = [r for r in rows if "eval_return" in r]
+    assert evals and math.isfinite(evals[-1]["eval_return"])
+    assert summary["env_steps"] >= cfg.steps
+    assert (Path(cfg.logdir) / "checkpoints" / "latest.pt").exists()
+
+
+def test_tiny_run_trains_every_loss_row_names_its_losses_cvrl(tmp_path):
+    cfg = tiny_cfg(tmp_path, method="cvrl", task="cartpole_swingup", steps=200)
+    c2rl.train(cfg, quiet=True)
+    rows = [r for r in read_metrics(cfg.logdir) if "loss_cvrl" in r]
+    assert rows and all(math.isfinite(r["loss_cvrl"]) and "loss_dscl" not in r for r in rows)
+
+
+def test_a_non_finite_loss_stops_the_run_naming_the_loss(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(c2rl, "dscl_loss", lambda logits, bins: logits.sum() * float("nan"))
+    argv = ["--preset", "tiny", "--logdir", str(tmp_path / "nan"), "--threads", "2"]
+    assert c2rl.main(argv) != 0
+    err = capsys.readouterr().err
+    assert "error: loss_dscl" in err and "nan at update 1 " in err  # named first: the cause
