@@ -250,6 +250,24 @@ def mlp(inp: int, width: int, layers: int, out: int) -> nn.Sequential:
     return nn.Sequential(*mods, nn.Linear(size, out))
 
 
+class _ReLU(torch.autograd.Function):
+    """ReLU with the same values and gradients as F.relu, in place on the conv output, whose backward
+    writes into a preallocated buffer: PyTorch's functional threshold_backward runs ~4x slower on large
+    CPU activations (measured in bench_c2rl.py), and the encoder's ReLUs are a third of its backward."""
+
+    @staticmethod
+    def forward(ctx, x):
+        x.relu_()
+        ctx.mark_dirty(x)
+        ctx.save_for_backward(x)
+        return x
+
+    @staticmethod
+    def backward(ctx, grad):
+        (out,) = ctx.saved_tensors
+        return torch.ops.aten.threshold_backward.grad_input(grad, out, 0, grad_input=torch.empty_like(out))
+
+
 class Encoder(nn.Module):
     """4 conv layers (d, 2d, 4d, 8d channels, kernel 4, stride 2, ReLU): 64x64x3 -> 32d (1024)."""
 
@@ -264,7 +282,7 @@ class Encoder(nn.Module):
         lead = obs.shape[:-3]
         x = obs.reshape(-1, *obs.shape[-3:]).permute(0, 3, 1, 2).float() / 255 - 0.5  # [n, 3, H, W]
         for conv in self.convs:
-            x = F.relu(conv(x))
+            x = _ReLU.apply(conv(x))
         return x.flatten(1).reshape(*lead, self.out_size)
 
 
@@ -630,6 +648,20 @@ class DMCEnv:
 
 # --- training loop ------------------------------------------------------------------------------
 
+def keep_freed_memory():
+    """Ask glibc to serve every allocation from the heap and never trim it (M_MMAP_MAX = 0,
+    M_TRIM_THRESHOLD = 1 GiB). Otherwise each multi-MB activation of an update is a fresh mmap that
+    page-faults in again: measured 3.3 s instead of 4.3-5.0 s per paper-size update on 2 CPU cores,
+    at ~0.7 GB more peak RSS. A no-op where libc has no mallopt."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-4, 0)  # M_MMAP_MAX
+        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
 class NonFiniteLoss(RuntimeError):
     pass
 
@@ -760,6 +792,7 @@ def train(cfg: Config, quiet: bool = False) -> dict:
 
     validate(cfg)
     device = resolve_device(cfg.device)
+    keep_freed_memory()
     torch.set_num_threads(cfg.threads or os.cpu_count())
     seed_everything(cfg.seed, cfg.deterministic)
     logdir = Path(cfg.logdir) if cfg.logdir else default_logdir(cfg)
