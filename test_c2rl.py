@@ -538,3 +538,130 @@ def test_a_non_finite_loss_stops_the_run_naming_the_loss(tmp_path, monkeypatch, 
     assert c2rl.main(argv) != 0
     err = capsys.readouterr().err
     assert "error: loss_dscl" in err and "nan at update 1 " in err  # named first: the cause
+
+
+# --- natural backgrounds (natural_bg.py) --------------------------------------------------------
+
+import natural_bg  # noqa: E402
+
+
+@given(st.integers(0, 2**31 - 1), st.floats(0, 1))
+def test_natural_composite_changes_exactly_the_mask_pixels(seed, p):
+    rng = np.random.default_rng(seed)
+    frame = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    background = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    mask = rng.random((16, 16)) < p
+    before = frame.copy()
+    out = natural_bg.composite(frame, mask, background)
+    assert out.dtype == np.uint8 and np.array_equal(frame, before)  # pure
+    assert np.array_equal(out[~mask], frame[~mask])  # agent pixels byte-identical
+    assert np.array_equal(out[mask], background[mask])
+
+
+@pytest.mark.parametrize("task,fraction", [("reacher_easy", 0.966), ("walker_walk", 0.927)])
+def test_natural_mask_covers_the_measured_background_fraction(task, fraction):
+    env = c2rl.DMCEnv(task, 0, 2, 1000)
+    env.reset()
+    mask = natural_bg.background_mask(env.env.physics, 64, 64)
+    assert mask.dtype == bool and mask.shape == (64, 64)
+    assert abs(mask.mean() - fraction) < 0.02
+
+
+def test_natural_default_clips_are_real_video_and_the_same_seed_gives_the_same_frames():
+    source = natural_bg.load_source(None, 64, "train", max_frames=50, quiet=True)
+    assert len(source.videos) >= 2 and all(v.dtype == np.uint8 and v.shape[1:] == (64, 64, 3) for v in source.videos)
+    assert np.diff(source.videos[0].astype(np.int16), axis=0).std() > 1  # moving footage, not a still
+
+    def frames(seed):
+        source.reset(np.random.default_rng(seed))
+        return np.stack([source.next() for _ in range(5)])
+    assert np.array_equal(frames(3), frames(3))
+    test = natural_bg.load_source(None, 64, "test", max_frames=5, quiet=True)
+    assert not any(np.array_equal(t[0], v[0]) for t in test.videos for v in source.videos)  # held out
+
+
+def test_natural_playback_advances_one_frame_per_step_and_loops():
+    frames = np.arange(3, dtype=np.uint8)[:, None, None, None] * np.ones((1, 4, 4, 3), np.uint8)
+    source = natural_bg.VideoSource([frames])
+    source.reset(np.random.default_rng(0))
+    start = source.t
+    seen = [int(source.next()[0, 0, 0]) for _ in range(7)]
+    assert seen == [(start + k) % 3 for k in range(7)]
+
+
+def write_clip(path, colours, size=64):
+    import imageio_ffmpeg
+    writer = imageio_ffmpeg.write_frames(str(path), (size, size), fps=10, macro_block_size=1, quality=10)
+    writer.send(None)
+    for c in colours:
+        writer.send(np.full((size, size, 3), c, np.uint8).tobytes())
+    writer.close()
+
+
+def test_natural_decoding_a_written_clip_round_trips(tmp_path):
+    colours = [(200, 30, 30), (30, 200, 30), (30, 30, 200), (220, 220, 40)]
+    write_clip(tmp_path / "clip.mp4", colours, size=96)
+    frames = natural_bg.decode_video(tmp_path / "clip.mp4", 64, 100)
+    assert frames.shape == (4, 64, 64, 3) and frames.dtype == np.uint8  # scaled 96 -> 64 by ffmpeg
+    for frame, c in zip(frames, colours):
+        assert np.abs(frame.reshape(-1, 3).mean(0) - c).max() < 12
+
+
+def test_natural_reads_cvrl_arrays_and_uses_the_train_test_split(tmp_path):
+    (tmp_path / "train").mkdir(); (tmp_path / "test").mkdir()
+    arr = np.random.default_rng(0).integers(0, 256, (2, 5, 3, 32, 32), dtype=np.uint8)  # (V, F, C, H, W)
+    np.save(tmp_path / "train" / "a.npy", arr)
+    np.savez(tmp_path / "test" / "b.npz", arr[:1])
+    train = natural_bg.load_source(tmp_path, 64, "train", quiet=True)
+    test = natural_bg.load_source(tmp_path, 64, "test", quiet=True)
+    assert len(train.videos) == 2 and len(test.videos) == 1
+    assert train.videos[0].shape == (5, 64, 64, 3)
+    assert np.array_equal(train.videos[0][0, ::2, ::2], np.moveaxis(arr[0, 0], 0, -1))
+
+
+def test_natural_split_of_plain_files_is_deterministic_and_disjoint(tmp_path):
+    files = [tmp_path / f"v{i}.mp4" for i in range(7)]
+    train, test = natural_bg.split_files(files, "train"), natural_bg.split_files(files, "test")
+    assert test == [tmp_path / "v4.mp4"] and sorted(train + test) == sorted(files)
+    assert natural_bg.split_files(files[::-1], "test") == test
+
+
+def test_natural_bad_inputs_are_one_clear_error(tmp_path):
+    with pytest.raises(natural_bg.VideoSourceError, match="no video"):
+        natural_bg.load_source(tmp_path, 64, "train", quiet=True)  # empty
+    with open(tmp_path / "natural_train.pkl", "wb") as f:
+        c2rl_pickle = __import__("pickle")
+        c2rl_pickle.dump(np.zeros((4, 64, 64)), f)
+    with pytest.raises(natural_bg.VideoSourceError, match="videos, frames, C, H, W"):
+        natural_bg.load_source(tmp_path, 64, "train", quiet=True)
+    (tmp_path / "natural_train.pkl").unlink()
+    (tmp_path / "broken.mp4").write_bytes(b"not a video")
+    with pytest.warns(UserWarning, match="broken.mp4"), pytest.raises(natural_bg.VideoSourceError, match="broken.mp4"):
+        natural_bg.load_source(tmp_path, 64, "train", quiet=True)
+    for split in ("train", "test"):
+        (tmp_path / split).mkdir()
+        write_clip(tmp_path / split / "good.mp4", [(10, 20, 30)] * 3)
+    (tmp_path / "broken.mp4").rename(tmp_path / "train" / "broken.mp4")
+    with pytest.warns(UserWarning, match="broken.mp4"):
+        assert len(natural_bg.load_source(tmp_path, 64, "train", quiet=True).videos) == 1
+
+
+@pytest.mark.parametrize("setup", ["missing", "empty", "corrupt"])
+def test_cli_bad_video_dir_exits_2_and_writes_no_run(tmp_path, setup):
+    d = tmp_path / "videos"
+    if setup != "missing":
+        d.mkdir()
+    if setup == "corrupt":
+        (d / "x.mp4").write_bytes(b"\x00" * 100)
+    run = tmp_path / "run"
+    r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--background", "natural",
+                        "--video-dir", str(d), "--logdir", str(run)], capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "error" in r.stderr.strip().splitlines()[-1]
+    assert not run.exists()
+
+
+def test_tiny_natural_background_run_completes(tmp_path):
+    cfg = tiny_cfg(tmp_path, background="natural", steps=200)
+    summary = c2rl.train(cfg, quiet=True)
+    assert summary["env_steps"] >= 200 and math.isfinite(summary["eval_return"])
