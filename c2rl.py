@@ -110,6 +110,8 @@ class Config:
     # evaluation
     eval_every: int = arg(10_000, "environment steps between evaluations (mean action)")
     eval_episodes: int = arg(1, "episodes per evaluation")
+    video_every: int = arg(5, "write an mp4 of the first episode of every k-th evaluation (0: never)")
+    resume: str = arg("", "continue the run in this directory from its checkpoints/latest.pt")
 
 
 def presets(name: str, task: str) -> dict:
@@ -172,6 +174,7 @@ def validate(cfg: Config) -> None:
         value = getattr(cfg, name)
         checks.append((value > 0, f"--{name.replace('_', '-')} must be positive, got {value}"))
     checks.append((cfg.prefill >= 0, f"--prefill must be >= 0, got {cfg.prefill}"))
+    checks.append((cfg.video_every >= 0, f"--video-every must be >= 0, got {cfg.video_every}"))
     checks.append((cfg.time_limit // cfg.action_repeat >= cfg.seq_len,
                    f"--seq-len {cfg.seq_len} is longer than an episode "
                    f"({cfg.time_limit // cfg.action_repeat} agent steps)"))
@@ -735,19 +738,36 @@ def atomic_write(path: Path, write):
 
 
 class Logger:
-    """metrics.jsonl rows (every row carries env_steps) and a one-line console summary."""
+    """metrics.jsonl rows (every row carries env_steps), a one-line console summary, and TensorBoard
+    events (charts/..., losses/...) when tensorboard is installed."""
 
-    def __init__(self, logdir: Path, quiet: bool = False):
-        self.path = logdir / "metrics.jsonl"
-        self.quiet = quiet
+    def __init__(self, logdir: Path, quiet: bool = False, cfg: Config | None = None):
+        self.path, self.quiet, self.tb = logdir / "metrics.jsonl", quiet, None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            self.tb = SummaryWriter(str(logdir))
+            if cfg is not None:
+                table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(cfg).items())
+                self.tb.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        except ImportError:
+            pass
 
     def write(self, row: dict, echo=None):
         row = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}
         with open(self.path, "a") as f:
             f.write(json.dumps(row) + "\n")
+        if self.tb is not None:
+            for k, v in row.items():
+                if k != "env_steps" and isinstance(v, (int, float)):
+                    tag = f"losses/{k[5:]}" if k.startswith("loss_") else f"charts/{k}"
+                    self.tb.add_scalar(tag, v, row["env_steps"])
         if echo and not self.quiet:
             echo(" | ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
                             for k, v in row.items()))
+
+    def close(self):
+        if self.tb is not None:
+            self.tb.close()
 
 
 def run_episode(env: DMCEnv, agent: Agent, device, explore: bool, noise: float, rng=None):
@@ -805,12 +825,111 @@ def default_logdir(cfg: Config) -> Path:
     return Path("runs") / f"{cfg.task}__{cfg.method}__seed{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+# --- run directory: episodes, checkpoints, resume -----------------------------------------------
+
+class Interrupted(Exception):
+    pass
+
+
+def _interrupt(signum, frame):
+    raise Interrupted(signal.Signals(signum).name)
+
+
+def save_episode(directory: Path, index: int, episode: dict):
+    """episodes/{index:06d}-{steps}.npz, compressed uint8 frames; temp file + os.replace."""
+    name = f"{index:06d}-{len(episode['reward']) - 1}.npz"
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, obs=episode["obs"], action=episode["action"], reward=episode["reward"])
+    atomic_write(directory / name, write)
+
+
+def episode_files(directory: Path) -> list[tuple[int, Path]]:
+    return sorted((int(p.name.split("-")[0]), p) for p in directory.glob("[0-9]*-[0-9]*.npz"))
+
+
+def load_checkpoint(run_dir: Path) -> dict:
+    """checkpoints/latest.pt of a run directory, or ValueError with one line."""
+    path = Path(run_dir) / "checkpoints" / "latest.pt"
+    if not path.exists():
+        raise ValueError(f"--resume {run_dir}: no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt["config"], ckpt["agent"], ckpt["counters"]
+    except Exception as e:
+        raise ValueError(f"--resume {run_dir}: checkpoint {path} is unreadable ({type(e).__name__})") from None
+    return ckpt
+
+
+RESUMABLE_CHANGES = ("resume", "steps", "device", "threads", "logdir")  # may differ from the checkpoint
+
+
+class Run:
+    """Everything a checkpoint must restore for the run to continue as if never stopped."""
+
+    def __init__(self, cfg: Config, device, backgrounds: dict):
+        self.cfg, self.device = cfg, device
+        self.env = DMCEnv(cfg.task, cfg.seed, cfg.action_repeat, cfg.time_limit, cfg.image_size,
+                          cfg.camera, cfg.fast_render, backgrounds["train"])
+        self.eval_env = DMCEnv(cfg.task, cfg.seed + 10_000, cfg.action_repeat, cfg.time_limit,
+                               cfg.image_size, cfg.camera, cfg.fast_render, backgrounds["test"])  # held-out videos
+        self.agent = Agent(cfg, self.env.action_dim).to(device)
+        self.opts = make_optimizers(self.agent, cfg)
+        self.replay = Replay(np.random.default_rng(cfg.seed), cfg.return_window)
+        self.explore_rng = np.random.default_rng(cfg.seed + 1)
+        self.returns = ReturnRange()
+        self.should_train, self.should_eval = Every(cfg.train_every), Every(cfg.eval_every)
+        self.counters = {"env_steps": 0, "episodes": 0, "evals": 0, "metrics_bytes": 0, "finished": False}
+
+    def _generators(self):
+        return {"replay": self.replay.rng, "explore": self.explore_rng, "env_bg": self.env.bg_rng,
+                "eval_bg": self.eval_env.bg_rng}
+
+    def state_dict(self) -> dict:
+        cuda = [t for t in torch.cuda.get_rng_state_all()] if self.device.type == "cuda" else []
+        tasks = {}
+        for name, env in (("env", self.env), ("eval", self.eval_env)):
+            kind, keys, pos, has_gauss, cached = env.env.task.random.get_state()
+            tasks[name] = [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached]
+        return {"agent": self.agent.state_dict(),
+                "optimizers": {k: o.state_dict() for k, o in self.opts.items()},
+                "config": dataclasses.asdict(self.cfg), "counters": dict(self.counters),
+                "schedule": [self.should_train.last, self.should_eval.last],
+                "return_range": [self.returns.low, self.returns.high],
+                "rng": {"torch": torch.get_rng_state(), "cuda": cuda, "task": tasks,
+                        **{k: g.bit_generator.state for k, g in self._generators().items()}}}
+
+    def load_state_dict(self, ckpt: dict):
+        self.agent.load_state_dict(ckpt["agent"])
+        for k, o in self.opts.items():
+            o.load_state_dict(ckpt["optimizers"][k])
+        self.counters = dict(ckpt["counters"])
+        self.should_train.last, self.should_eval.last = ckpt["schedule"]
+        self.returns.low, self.returns.high = ckpt["return_range"]
+        rng = ckpt["rng"]
+        torch.set_rng_state(rng["torch"])
+        if self.device.type == "cuda" and rng["cuda"]:
+            torch.cuda.set_rng_state_all(rng["cuda"])
+        for name, env in (("env", self.env), ("eval", self.eval_env)):
+            kind, keys, pos, has_gauss, cached = rng["task"][name]
+            env.env.task.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+        for k, g in self._generators().items():
+            g.bit_generator.state = rng[k]
+
+
 def train(cfg: Config, quiet: bool = False) -> dict:
-    """Train C2RL per cfg; returns a summary (final eval return, steps, seconds, logdir)."""
+    """Train C2RL per cfg (resuming cfg.resume when set); returns a summary (final eval return,
+    env steps, seconds, logdir). Writes <logdir>/{config.json, metrics.jsonl, episodes/, checkpoints/,
+    videos/}; a checkpoint at every evaluation, at the end and on SIGINT/SIGTERM."""
     from tqdm import tqdm
 
     validate(cfg)
     device = resolve_device(cfg.device)
+    ckpt = load_checkpoint(Path(cfg.resume)) if cfg.resume else None
+    logdir = Path(cfg.resume or cfg.logdir or default_logdir(cfg))
+    if ckpt is None and (logdir / "checkpoints" / "latest.pt").exists():
+        raise ValueError(f"--logdir {logdir} already holds a run; continue it with --resume {logdir}")
     keep_freed_memory()
     torch.set_num_threads(cfg.threads or os.cpu_count())
     seed_everything(cfg.seed, cfg.deterministic)
@@ -820,74 +939,125 @@ def train(cfg: Config, quiet: bool = False) -> dict:
         backgrounds = {split: natural_bg.load_source(cfg.video_dir or None, cfg.image_size, split,
                                                      grayscale=cfg.bg_grayscale, quiet=quiet)
                        for split in ("train", "test")}
-    logdir = Path(cfg.logdir) if cfg.logdir else default_logdir(cfg)
-    logdir.mkdir(parents=True, exist_ok=True)
-    (logdir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
-    log = Logger(logdir, quiet)
-
-    env = DMCEnv(cfg.task, cfg.seed, cfg.action_repeat, cfg.time_limit, cfg.image_size, cfg.camera,
-                 cfg.fast_render, backgrounds["train"])
-    eval_env = DMCEnv(cfg.task, cfg.seed + 10_000, cfg.action_repeat, cfg.time_limit, cfg.image_size,
-                      cfg.camera, cfg.fast_render, backgrounds["test"])  # held-out videos
-    agent = Agent(cfg, env.action_dim).to(device)
-    opts = make_optimizers(agent, cfg)
-    replay = Replay(np.random.default_rng(cfg.seed), cfg.return_window)
-    explore_rng = np.random.default_rng(cfg.seed + 1)
-    returns = ReturnRange()
-
-    # ETA from one measured update and the measured frame time
+    run = Run(cfg, device, backgrounds)
+    # ETA from one measured update and the measured frame time, before any state is restored or
+    # saved, so that a resumed run continues exactly like an uninterrupted one
+    run.env.reset()
     t0 = time.perf_counter()
-    env.reset(); [env.step(np.zeros(env.action_dim)) for _ in range(5)]
-    step_s = (time.perf_counter() - t0) / 6
-    wm_s, beh_s = time_update(agent, cfg, device)
-    n_updates = max(0, cfg.steps - cfg.prefill) // cfg.train_every * cfg.train_steps + cfg.train_steps
-    eta = n_updates * (wm_s + beh_s) + (cfg.steps + cfg.steps // cfg.eval_every * cfg.eval_episodes
-                                        * cfg.time_limit) / cfg.action_repeat * step_s
+    for _ in range(5):
+        run.env.step(np.zeros(run.env.action_dim))
+    step_s = (time.perf_counter() - t0) / 5
+    wm_s, beh_s = time_update(run.agent, cfg, device)
+    try:
+        for sub in ("episodes", "checkpoints", "videos"):
+            (logdir / sub).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--logdir {logdir} is not writable ({e.strerror or type(e).__name__})") from None
+    episodes_dir, metrics = logdir / "episodes", logdir / "metrics.jsonl"
+
+    def checkpoint():
+        run.counters["metrics_bytes"] = metrics.stat().st_size if metrics.exists() else 0
+        atomic_write(logdir / "checkpoints" / "latest.pt", lambda p: torch.save(run.state_dict(), p))
+
+    if ckpt is not None:  # continue exactly from the checkpoint; later rows and episodes are set aside
+        run.load_state_dict(ckpt)
+        if run.counters["finished"] and run.counters["env_steps"] >= cfg.steps:
+            return {"eval_return": float("nan"), "env_steps": run.counters["env_steps"],
+                    "logdir": str(logdir), "seconds": 0.0, "already_finished": True}
+        run.counters["finished"] = False
+        if metrics.exists() and metrics.stat().st_size > run.counters["metrics_bytes"]:
+            with open(metrics, "r+b") as f:
+                f.seek(run.counters["metrics_bytes"])
+                tail = f.read()
+                f.truncate(run.counters["metrics_bytes"])
+            with open(logdir / "metrics.after_checkpoint.jsonl", "ab") as f:
+                f.write(tail)
+        for index, path in episode_files(episodes_dir):
+            if index < run.counters["episodes"]:
+                with np.load(path) as ep:
+                    run.replay.add({k: ep[k] for k in ("obs", "action", "reward")})
+            else:
+                (episodes_dir / "after_checkpoint").mkdir(exist_ok=True)
+                os.replace(path, episodes_dir / "after_checkpoint" / path.name)
+    else:
+        checkpoint()  # from the first moment on, the directory resumes
+    (logdir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
+    log = Logger(logdir, quiet, cfg)
+    agent, env, counters = run.agent, run.env, run.counters
+
+    todo = max(0, cfg.steps - counters["env_steps"])
+    eta = (todo // cfg.train_every * cfg.train_steps * (wm_s + beh_s)
+           + (todo + todo // cfg.eval_every * cfg.eval_episodes * cfg.time_limit) / cfg.action_repeat * step_s)
     say = (lambda *a: None) if quiet else print
     say(f"c2rl: task {cfg.task} | method {cfg.method} | device {device} | preset {cfg.preset} | "
-        f"{cfg.steps} env steps | update {wm_s + beh_s:.2f} s | frame {1000 * step_s:.1f} ms | "
-        f"ETA {eta / 3600:.1f} h | logdir {logdir}")
+        f"{'resuming at ' + str(counters['env_steps']) + ' of ' if ckpt else ''}{cfg.steps} env steps | "
+        f"update {wm_s + beh_s:.2f} s | frame {1000 * step_s:.1f} ms | ETA {eta / 3600:.1f} h | logdir {logdir}")
 
-    should_train, should_eval = Every(cfg.train_every), Every(cfg.eval_every)
-    env_steps, start, last_return, eval_return = 0, time.perf_counter(), float("nan"), float("nan")
-    bar = tqdm(total=cfg.steps, unit="step", disable=quiet, dynamic_ncols=True)
-    while env_steps < cfg.steps:
-        if should_eval(env_steps):
-            eval_return = float(np.mean([run_episode(eval_env, agent, device, False, 0)["reward"].sum()
-                                         for _ in range(cfg.eval_episodes)]))
-            log.write({"env_steps": env_steps, "eval_return": eval_return,
-                       "wall_s": time.perf_counter() - start}, bar.write)
-        random_phase = env_steps < cfg.prefill
-        ep = run_episode(env, agent, device, True, cfg.expl_noise, explore_rng if random_phase else None)
-        replay.add(ep)
-        n = (len(ep["reward"]) - 1) * cfg.action_repeat
-        env_steps += n
-        bar.update(n)
-        last_return = float(ep["reward"].sum())
-        log.write({"env_steps": env_steps, "train_return": last_return})
-        bar.set_postfix(ret=f"{last_return:.1f}", fps=f"{env_steps / (time.perf_counter() - start):.0f}")
-        if env_steps >= cfg.prefill:
-            phases = should_train(env_steps)  # every train_every env steps, train_steps updates
-            if phases:
-                metrics = [train_batch(agent, opts, replay, returns, cfg, device)
-                           for _ in range(phases * cfg.train_steps)]
-                stacked = torch.stack([torch.stack(list(m.values())) for m in metrics]).cpu()  # [U, K]
-                check_finite(stacked, list(metrics[0]), env_steps)
-                row = dict(zip(metrics[0], stacked.mean(0).tolist()))  # one host sync per phase
-                log.write({"env_steps": env_steps, **row, "r_min": returns.low, "r_max": returns.high,
-                           "fps": env_steps / (time.perf_counter() - start)})
-    eval_return = float(np.mean([run_episode(eval_env, agent, device, False, 0)["reward"].sum()
-                                 for _ in range(cfg.eval_episodes)]))
-    log.write({"env_steps": env_steps, "eval_return": eval_return,
-               "wall_s": time.perf_counter() - start}, bar.write)
-    bar.close()
-    ckpt = {"agent": agent.state_dict(), "optimizers": {k: o.state_dict() for k, o in opts.items()},
-            "config": dataclasses.asdict(cfg), "env_steps": env_steps,
-            "return_range": (returns.low, returns.high)}
-    (logdir / "checkpoints").mkdir(exist_ok=True)
-    atomic_write(logdir / "checkpoints" / "latest.pt", lambda p: torch.save(ckpt, p))
-    return {"eval_return": eval_return, "env_steps": env_steps, "logdir": str(logdir),
+    def evaluate():
+        episodes = [run_episode(run.eval_env, agent, device, False, 0) for _ in range(cfg.eval_episodes)]
+        counters["evals"] += 1
+        if cfg.video_every and (counters["evals"] - 1) % cfg.video_every == 0:
+            write_video(logdir / "videos" / f"eval_{counters['env_steps']:08d}.mp4", episodes[0]["obs"])
+        value = float(np.mean([ep["reward"].sum() for ep in episodes]))
+        log.write({"env_steps": counters["env_steps"], "eval_return": value,
+                   "wall_s": time.perf_counter() - start}, bar.write)
+        return value
+
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    start, start_steps, eval_return = time.perf_counter(), counters["env_steps"], float("nan")
+    bar = tqdm(total=cfg.steps, initial=counters["env_steps"], unit="step", disable=quiet, dynamic_ncols=True)
+    try:
+        while counters["env_steps"] < cfg.steps:
+            if run.should_eval(counters["env_steps"]):
+                eval_return = evaluate()
+                checkpoint()
+            random_phase = counters["env_steps"] < cfg.prefill
+            ep = run_episode(env, agent, device, True, cfg.expl_noise, run.explore_rng if random_phase else None)
+            save_episode(episodes_dir, counters["episodes"], ep)
+            run.replay.add(ep)
+            counters["episodes"] += 1
+            n = (len(ep["reward"]) - 1) * cfg.action_repeat
+            counters["env_steps"] += n
+            bar.update(n)
+            fps = (counters["env_steps"] - start_steps) / (time.perf_counter() - start)
+            log.write({"env_steps": counters["env_steps"], "train_return": float(ep["reward"].sum())})
+            bar.set_postfix(ret=f"{ep['reward'].sum():.1f}", fps=f"{fps:.0f}")
+            if counters["env_steps"] >= cfg.prefill:
+                phases = run.should_train(counters["env_steps"])  # every train_every env steps
+                if phases:
+                    rows = [train_batch(agent, run.opts, run.replay, run.returns, cfg, device)
+                            for _ in range(phases * cfg.train_steps)]
+                    stacked = torch.stack([torch.stack(list(m.values())) for m in rows]).cpu()  # [U, K]
+                    check_finite(stacked, list(rows[0]), counters["env_steps"])
+                    row = dict(zip(rows[0], stacked.mean(0).tolist()))  # one host sync per phase
+                    log.write({"env_steps": counters["env_steps"], **row, "r_min": run.returns.low,
+                               "r_max": run.returns.high, "fps": fps})
+        eval_return = evaluate()
+        counters["finished"] = True
+        checkpoint()
+    except Interrupted as e:
+        # the counters describe the last finished episode; a half-done phase is repeated on resume
+        checkpoint()
+        raise Interrupted(f"{e} at env step {counters['env_steps']}: checkpoint saved, continue with "
+                          f"--resume {logdir}") from None
+    finally:
+        bar.close()
+        log.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return {"eval_return": eval_return, "env_steps": counters["env_steps"], "logdir": str(logdir),
             "seconds": time.perf_counter() - start}
+
+
+def write_video(path: Path, frames: np.ndarray, fps: int = 25):
+    """uint8 [T, H, W, 3] -> mp4 (imageio-ffmpeg), shown at 4x size."""
+    import imageio_ffmpeg
+    frames = frames.repeat(4, 1).repeat(4, 2)
+    writer = imageio_ffmpeg.write_frames(str(path), frames.shape[2:0:-1], fps=fps, quality=7)
+    writer.send(None)
+    for frame in frames:
+        writer.send(np.ascontiguousarray(frame))
+    writer.close()
 
 
 # --- CLI ----------------------------------------------------------------------------------------
@@ -918,8 +1088,16 @@ def parse_config(argv=None) -> Config:
     parser = build_parser()
     given = vars(parser.parse_args(argv))
     try:
-        base = presets(given.get("preset", "paper"), given.get("task", Config.task))
-        cfg = Config(**{**base, **given})
+        if given.get("resume"):  # the run's own config, which explicit flags may not contradict
+            saved = load_checkpoint(Path(given["resume"]))["config"]
+            clash = [f"--{k.replace('_', '-')} {v} (the run has {saved.get(k)})" for k, v in given.items()
+                     if k not in RESUMABLE_CHANGES and saved.get(k) != v]
+            if clash:
+                raise ValueError(f"--resume {given['resume']}: {', '.join(clash)}; only "
+                                 f"{', '.join('--' + k for k in RESUMABLE_CHANGES[1:])} may change")
+            cfg = Config(**{**saved, **given, "logdir": given["resume"]})
+        else:
+            cfg = Config(**{**presets(given.get("preset", "paper"), given.get("task", Config.task)), **given})
         validate(cfg)
     except ValueError as e:
         parser.error(str(e))
@@ -936,8 +1114,8 @@ def main(argv=None) -> int:
     except NonFiniteLoss as e:
         print(f"c2rl: error: {e}", file=sys.stderr)
         return 3
-    except KeyboardInterrupt:
-        print("c2rl: interrupted", file=sys.stderr)
+    except Interrupted as e:
+        print(f"c2rl: interrupted by {e}", file=sys.stderr)
         return 130
     print(f"c2rl: done | eval_return {summary['eval_return']:.1f} | {summary['env_steps']} env steps | "
           f"{summary['seconds'] / 60:.1f} min | {summary['logdir']}")

@@ -665,3 +665,150 @@ def test_tiny_natural_background_run_completes(tmp_path):
     cfg = tiny_cfg(tmp_path, background="natural", steps=200)
     summary = c2rl.train(cfg, quiet=True)
     assert summary["env_steps"] >= 200 and math.isfinite(summary["eval_return"])
+
+
+# --- runs that survive: checkpoints, resume, determinism ----------------------------------------
+
+import signal  # noqa: E402
+import time  # noqa: E402
+
+WALL = ("wall_s", "fps")
+
+
+def rows_without_wall(logdir):
+    return [{k: v for k, v in r.items() if k not in WALL} for r in read_metrics(logdir)]
+
+
+def c2rl_cli(*args, **kw):
+    return subprocess.run([sys.executable, str(HERE / "c2rl.py"), *map(str, args)], capture_output=True,
+                          text=True, **kw)
+
+
+def dir_snapshot(d: Path) -> dict:
+    return {p: p.read_bytes() for p in sorted(Path(d).rglob("*")) if p.is_file()}
+
+
+def test_run_two_tiny_cpu_runs_with_one_seed_write_identical_metrics(tmp_path):
+    a = tiny_cfg(tmp_path / "a", deterministic=True)
+    b = tiny_cfg(tmp_path / "b", deterministic=True)
+    c2rl.train(a, quiet=True)
+    c2rl.train(b, quiet=True)
+    assert rows_without_wall(a.logdir) == rows_without_wall(b.logdir)
+    assert any("loss_dscl" in r for r in rows_without_wall(a.logdir))
+
+
+def test_run_directory_holds_config_metrics_episodes_checkpoint_and_videos(tmp_path):
+    cfg = tiny_cfg(tmp_path, video_every=1)
+    c2rl.train(cfg, quiet=True)
+    d = Path(cfg.logdir)
+    assert json.loads((d / "config.json").read_text())["beta"] == cfg.beta
+    episodes = c2rl.episode_files(d / "episodes")
+    assert [i for i, _ in episodes] == list(range(len(episodes))) and episodes
+    with np.load(episodes[0][1]) as ep:
+        assert ep["obs"].dtype == np.uint8 and ep["obs"].shape[1:] == (64, 64, 3)
+        assert len(ep["obs"]) == len(ep["reward"]) == len(ep["action"])
+    ckpt = c2rl.load_checkpoint(d)
+    assert ckpt["counters"]["env_steps"] == cfg.steps and ckpt["counters"]["finished"]
+    videos = sorted((d / "videos").glob("*.mp4"))
+    assert videos and natural_bg.decode_video(videos[0], 64, 5).shape[0] > 0
+    assert list(d.glob("events.out.tfevents.*")), "TensorBoard events"
+
+
+def test_run_killed_with_sigkill_resumes_to_the_same_metrics_as_an_uninterrupted_run(tmp_path):
+    common = ["--preset", "tiny", "--steps", 1200, "--eval-every", 300, "--threads", 1, "--deterministic"]
+    ref = tmp_path / "ref"
+    assert c2rl_cli(*common, "--logdir", ref).returncode == 0
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), *map(str, common), "--logdir", str(run)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline:  # kill once it is past the second checkpoint, mid-run
+        rows = read_metrics(run) if (run / "metrics.jsonl").exists() else []
+        if any(r.get("env_steps", 0) >= 500 for r in rows):
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    r = c2rl_cli("--resume", run, "--threads", 1)
+    assert r.returncode == 0, r.stderr
+    rows = rows_without_wall(run)
+    assert rows == rows_without_wall(ref)  # nothing duplicated, nothing missing, same numbers
+    assert max(r["env_steps"] for r in rows) == 1200
+    for _, path in c2rl.episode_files(run / "episodes"):
+        with np.load(path) as ep:
+            assert ep["obs"].shape[0] == ep["reward"].shape[0]
+
+
+def test_run_sigterm_writes_a_checkpoint_and_the_run_resumes(tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--steps", "3000",
+                             "--threads", "1", "--logdir", str(run)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not ((run / "metrics.jsonl").exists() and
+                                          any("loss_sscl" in r for r in read_metrics(run))):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "SIGTERM" in err and "Traceback" not in err
+    steps = c2rl.load_checkpoint(run)["counters"]["env_steps"]
+    assert steps > 0
+    r = c2rl_cli("--resume", run, "--threads", 1, "--steps", steps + 200)
+    assert r.returncode == 0, r.stderr
+    assert c2rl.load_checkpoint(run)["counters"]["env_steps"] == steps + 200
+
+
+def test_run_finished_run_resumed_again_changes_nothing(tmp_path):
+    cfg = tiny_cfg(tmp_path, steps=200)
+    c2rl.train(cfg, quiet=True)
+    before = dir_snapshot(cfg.logdir)
+    assert c2rl_cli("--resume", cfg.logdir).returncode == 0
+    assert dir_snapshot(cfg.logdir) == before
+
+
+def test_run_non_finite_loss_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.setattr(c2rl, "dscl_loss", lambda logits, bins: logits.sum() * float("nan"))
+    cfg = tiny_cfg(tmp_path)
+    with pytest.raises(c2rl.NonFiniteLoss):
+        c2rl.train(cfg, quiet=True)
+    ckpt = c2rl.load_checkpoint(cfg.logdir)
+    assert all(torch.isfinite(v).all() for v in ckpt["agent"].values() if v.is_floating_point())
+
+
+def test_run_bad_resume_inputs_exit_2_and_overwrite_nothing(tmp_path):
+    assert c2rl_cli("--resume", tmp_path / "nothing").returncode == 2
+    cfg = tiny_cfg(tmp_path, steps=200)
+    c2rl.train(cfg, quiet=True)
+    d = Path(cfg.logdir)
+    before = dir_snapshot(d)
+    for args, message in [(["--resume", d, "--beta", 0.5], "beta"),  # disagrees with the checkpoint
+                          (["--preset", "tiny", "--logdir", d], "already holds a run")]:  # would overwrite
+        r = c2rl_cli(*args)
+        assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert dir_snapshot(d) == before
+    (d / "checkpoints" / "latest.pt").write_bytes(b"corrupt")
+    r = c2rl_cli("--resume", d)
+    assert r.returncode == 2 and "unreadable" in r.stderr and "Traceback" not in r.stderr
+    assert (d / "checkpoints" / "latest.pt").read_bytes() == b"corrupt"
+
+
+def test_run_unwritable_logdir_exits_2(tmp_path):
+    (tmp_path / "file").write_text("")
+    r = c2rl_cli("--preset", "tiny", "--logdir", tmp_path / "file" / "run")
+    assert r.returncode == 2 and "not writable" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_experiments_plot_groups_seeds_into_mean_and_std(tmp_path):
+    import experiments
+    for seed, offset in ((0, 0.0), (1, 10.0)):
+        d = tmp_path / f"s{seed}"
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"task": "reacher_easy", "method": "c2rl", "beta": 1.5, "seed": seed}))
+        (d / "metrics.jsonl").write_text("".join(json.dumps({"env_steps": s, "eval_return": s / 100 + offset}) + "\n"
+                                                 for s in (0, 1000, 2000)))
+    runs = [experiments.read_run(tmp_path / "s0"), experiments.read_run(tmp_path / "s1")]
+    steps, mean, std = experiments.mean_std_curve(runs)
+    np.testing.assert_allclose(mean, [5, 15, 25]) and np.testing.assert_allclose(std, [5, 5, 5])
+    out = tmp_path / "curves.png"
+    assert experiments.main(["plot", str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
