@@ -559,14 +559,18 @@ class ReturnRange:
         return discretize_returns(torch.from_numpy(limited), self.low, self.high, n_bins).numpy()
 
 
-def train_batch(agent: Agent, opts: dict, replay: "Replay", returns: ReturnRange, cfg: Config,
-                device) -> dict:
-    """Sample, bin the limited returns (Eq. 10), update the world model, then the behaviour."""
+def sample_batch(replay: "Replay", returns: ReturnRange, cfg: Config, device) -> dict:
+    """A [T, B] batch on device with the DSCL bins of its limited returns (Eq. 10)."""
     sample = replay.sample(cfg.batch_size, cfg.seq_len)
     returns.update(sample["limited"])
     sample["bins"] = returns.bins(sample.pop("limited"), cfg.return_bins)
-    batch = to_device(sample, device)
-    metrics, post = update_world_model(agent, opts, batch, cfg)
+    return to_device(sample, device)
+
+
+def train_batch(agent: Agent, opts: dict, replay: "Replay", returns: ReturnRange, cfg: Config,
+                device) -> dict:
+    """One update: sample, update the world model, then the behaviour from its posterior states."""
+    metrics, post = update_world_model(agent, opts, sample_batch(replay, returns, cfg, device), cfg)
     metrics.update(update_behaviour(agent, opts, post, cfg))
     return metrics
 

@@ -1,17 +1,32 @@
-"""The paper's figures as commands, around c2rl.py (which this file imports and never re-implements).
+"""The paper's experiments as commands, around c2rl.py (which this file imports and never re-implements).
 
     python experiments.py plot RUN_DIR... [--out curves.png]
         evaluation return vs env steps, mean ± std over seeds, one line per task/method/β (Fig. 3-5)
+    python experiments.py analyze RUN_DIR
+        Eq. 15: cosine similarity of posterior latent states for DSCL positive pairs (same
+        discretized limited return, different episodes) and negative pairs (Fig. 5a); table + PNG
+    python experiments.py similarity [--task walker_walk --episodes 20 --updates 300]
+        offline Fig. 5a: one fixed dataset, the world model alone trained with C2RL and with CVRL
+        from the same seed, both similarity pairs side by side
+    python experiments.py sweep --tasks T... --methods c2rl cvrl --betas 0 0.5 1.5 3 --seeds 0 1 2
+                                [--parallel N | --ray ADDRESS|local] [--logdir ROOT] [c2rl.py flags]
+        the grid, one run directory each; finished runs are skipped, interrupted ones resumed;
+        then a summary table (final and best eval return, mean ± std over seeds) and the curves
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+
+HERE = Path(__file__).resolve().parent
 
 
 # --- reading run directories --------------------------------------------------------------------
@@ -79,6 +94,245 @@ def plot(run_dirs: list[str], out: str, title: str = "") -> Path:
     return Path(out)
 
 
+# --- Eq. 15: similarity of latent states ------------------------------------------------------
+
+def encode_episodes(agent, cfg, episodes: list[dict], r_low: float, r_high: float):
+    """Posterior latent states of whole episodes -> z [N, F], DSCL bins [N], episode ids [N].
+
+    z_t = [E q(s_t | h_t, e_t), h_t]: the posterior mean rather than a sample, so the similarity
+    does not depend on sampling noise."""
+    import torch
+    import c2rl
+    feats, bins, ids = [], [], []
+    with torch.no_grad():
+        for i, ep in enumerate(episodes):
+            obs = torch.from_numpy(ep["obs"])[:, None]  # [L, 1, H, W, 3]
+            post = agent.wm.rssm.observe(agent.wm.encoder(obs), torch.from_numpy(ep["action"])[:, None])
+            feats.append(torch.cat([post["post_mean"], post["deter"]], -1)[:, 0])  # [L, F]
+            limited = c2rl.limited_returns(torch.from_numpy(ep["reward"]), cfg.return_window)
+            bins.append(c2rl.discretize_returns(limited, r_low, r_high, cfg.return_bins))
+            ids.append(torch.full((len(limited),), i))
+    return torch.cat(feats).numpy(), torch.cat(bins).numpy(), torch.cat(ids).numpy()
+
+
+def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Eq. 15: S(s_i, s_j) = s_iᵀ s_j / (|s_i| |s_j|), row by row."""
+    return (a * b).sum(-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1) + 1e-12)
+
+
+def pair_similarities(z, bins, ids, rng: np.random.Generator, pairs: int = 20000) -> dict:
+    """Cosine similarities of DSCL positive pairs (equal bin, different episodes) and negative pairs
+    (different bins), from uniformly drawn sample pairs."""
+    i, j = rng.integers(len(z), size=(2, 20 * pairs))
+    positive = (bins[i] == bins[j]) & (ids[i] != ids[j])
+    negative = bins[i] != bins[j]
+    out = {}
+    for name, keep in (("positive", positive), ("negative", negative)):
+        sel = np.flatnonzero(keep)[:pairs]
+        out[name] = cosine(z[i[sel]], z[j[sel]])
+    return out
+
+
+def summarize(sims: dict) -> dict:
+    return {k: {"mean": float(v.mean()) if len(v) else float("nan"),
+                "std": float(v.std()) if len(v) else float("nan"), "pairs": int(len(v))}
+            for k, v in sims.items()}
+
+
+def load_agent(run_dir: Path):
+    import torch
+    import c2rl
+    ckpt = c2rl.load_checkpoint(run_dir)
+    cfg = c2rl.Config(**ckpt["config"])
+    action_dim = ckpt["agent"]["actor.net.8.weight"].shape[0] // 2
+    agent = c2rl.Agent(cfg, action_dim)
+    agent.load_state_dict(ckpt["agent"])
+    return agent.eval(), cfg, ckpt
+
+
+def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, seed: int = 0) -> dict:
+    import c2rl
+    agent, cfg, ckpt = load_agent(run_dir)
+    files = c2rl.episode_files(Path(run_dir) / "episodes")[-max_episodes:]
+    if len(files) < 2:
+        raise ValueError(f"{run_dir}: analyze needs at least two stored episodes")
+    episodes = []
+    for _, path in files:
+        with np.load(path) as ep:
+            episodes.append({k: ep[k] for k in ("obs", "action", "reward")})
+    low, high = ckpt["return_range"]
+    if not np.isfinite(low):  # never trained: the range of the stored episodes
+        all_limited = np.concatenate([c2rl.limited_returns(__import__("torch").from_numpy(e["reward"]),
+                                                           cfg.return_window).numpy() for e in episodes])
+        low, high = float(all_limited.min()), float(all_limited.max())
+    z, bins, ids = encode_episodes(agent, cfg, episodes, low, high)
+    sims = pair_similarities(z, bins, ids, np.random.default_rng(seed))
+    result = {"run": str(run_dir), "episodes": len(episodes), "bins": int(len(np.unique(bins))),
+              **summarize(sims)}
+    if out is not None:
+        histogram({f"{cfg.method}": sims}, out, f"{cfg.task}: Eq. 15 cosine similarity of latent states")
+        result["png"] = str(out)
+    return result
+
+
+def histogram(by_method: dict, out: Path, title: str):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for method, sims in by_method.items():
+        for kind, values in sims.items():
+            if len(values):
+                ax.hist(values, bins=50, range=(-1, 1), alpha=0.5, density=True,
+                        label=f"{method} {kind} ({values.mean():.3f})")
+    ax.set_xlabel("cosine similarity S(s_i, s_j)")
+    ax.set_ylabel("density")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def similarity_experiment(task: str, episodes: int, updates: int, seed: int, preset: str,
+                          out: Path | None = None, quiet: bool = False) -> dict:
+    """Offline Fig. 5a: a fixed random-policy dataset, the world model alone trained for `updates`
+    steps with C2RL and with CVRL from the same seed, then Eq. 15 on the same dataset for both."""
+    import torch
+    import c2rl
+    c2rl.keep_freed_memory()
+    base = {**c2rl.presets(preset, task), "task": task, "preset": preset, "seed": seed}
+    cfg0 = c2rl.Config(**base)
+    env = c2rl.DMCEnv(task, seed, cfg0.action_repeat, cfg0.time_limit, cfg0.image_size, cfg0.camera, cfg0.fast_render)
+    rng = np.random.default_rng(seed)
+    data = [c2rl.run_episode(env, None, None, True, 0, rng=rng) for _ in range(episodes)]
+    results, sims_by_method = {}, {}
+    for method in ("c2rl", "cvrl"):
+        cfg = c2rl.Config(**{**base, "method": method})
+        c2rl.seed_everything(seed, False)
+        agent = c2rl.Agent(cfg, env.action_dim)
+        opts = c2rl.make_optimizers(agent, cfg)
+        replay, returns = c2rl.Replay(np.random.default_rng(seed), cfg.return_window), c2rl.ReturnRange()
+        for ep in data:
+            replay.add(ep)
+        for k in range(updates):
+            metrics, _ = c2rl.update_world_model(agent, opts, c2rl.sample_batch(replay, returns, cfg,
+                                                                                torch.device("cpu")), cfg)
+        if not quiet:
+            print(f"similarity: {method}: {updates} world-model updates, last loss "
+                  f"{metrics['loss_model'].item():.3f}", flush=True)
+        z, bins, ids = encode_episodes(agent.eval(), cfg, data, returns.low, returns.high)
+        sims_by_method[method] = pair_similarities(z, bins, ids, np.random.default_rng(seed))
+        results[method] = summarize(sims_by_method[method])
+    if out is not None:
+        histogram(sims_by_method, out, f"{task}: {episodes} episodes, {updates} world-model updates, seed {seed}")
+    return results
+
+
+def similarity_table(results: dict) -> str:
+    lines = ["| pairs | C2RL mean ± std | CVRL mean ± std | pairs drawn |", "|-|-|-|-|"]
+    for kind in ("positive", "negative"):
+        a, b = results["c2rl"][kind], results["cvrl"][kind]
+        lines.append(f"| {kind} | {a['mean']:.3f} ± {a['std']:.3f} | {b['mean']:.3f} ± {b['std']:.3f} | {a['pairs']} |")
+    return "\n".join(lines)
+
+
+# --- sweeps -------------------------------------------------------------------------------------
+
+def grid(tasks, methods, betas, seeds) -> list[dict]:
+    """One spec per run; CVRL has no DSCL, so β does not multiply its runs."""
+    specs = []
+    for task in tasks:
+        for method in methods:
+            for beta in (betas if method == "c2rl" else [None]):
+                for seed in seeds:
+                    name = f"{task}__{method}" + (f"__beta{beta:g}" if beta is not None else "") + f"__seed{seed}"
+                    args = ["--task", task, "--method", method, "--seed", str(seed)]
+                    specs.append({"name": name, "args": args + (["--beta", str(beta)] if beta is not None else [])})
+    return specs
+
+
+def run_status(run_dir: Path) -> str:
+    """'finished', 'interrupted' (a checkpoint to resume) or 'new'."""
+    import c2rl
+    try:
+        return "finished" if c2rl.load_checkpoint(run_dir)["counters"]["finished"] else "interrupted"
+    except ValueError:
+        return "new"
+
+
+def command(spec: dict, root: Path, passthrough: list[str]) -> tuple[list[str], str]:
+    run_dir = root / spec["name"]
+    status = run_status(run_dir)
+    where = ["--resume", str(run_dir)] if status == "interrupted" else ["--logdir", str(run_dir)]
+    return [sys.executable, str(HERE / "c2rl.py"), *spec["args"], *passthrough, *where], status
+
+
+def run_one(cmd: list[str], log_path: str) -> int:
+    """Run one c2rl.py command, its console output to log_path; -> exit status."""
+    with open(log_path, "ab") as log:
+        return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=HERE).returncode
+
+
+def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], parallel: int = 1,
+          ray_address: str | None = None, quiet: bool = False) -> dict:
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "logs").mkdir(exist_ok=True)
+    if "--threads" not in passthrough:  # share the cores between concurrent runs
+        passthrough = [*passthrough, "--threads", str(max(1, (os.cpu_count() or 1) // max(1, parallel)))]
+    jobs, skipped = [], []
+    for spec in grid(tasks, methods, betas, seeds):
+        cmd, status = command(spec, root, passthrough)
+        if status == "finished":
+            skipped.append(spec["name"])
+        else:
+            jobs.append((spec["name"], cmd, str(root / "logs" / f"{spec['name']}.log"), status))
+    say = (lambda *a: None) if quiet else print
+    say(f"sweep: {len(jobs)} runs to do ({sum(j[3] == 'interrupted' for j in jobs)} resumed), "
+        f"{len(skipped)} finished already, under {root}")
+    if ray_address:
+        import ray
+        ray.init(address=None if ray_address == "local" else ray_address,
+                 include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+        threads = int(passthrough[passthrough.index("--threads") + 1])
+        remote = ray.remote(num_cpus=threads)(run_one)  # the run directories must be on shared storage
+        codes = ray.get([remote.remote(cmd, log) for _, cmd, log, _ in jobs])
+        if ray_address == "local":
+            ray.shutdown()
+    else:
+        with ThreadPoolExecutor(max_workers=max(1, parallel)) as pool:
+            codes = list(pool.map(lambda job: run_one(job[1], job[2]), jobs))
+    failed = [name for (name, *_), code in zip(jobs, codes) if code != 0]
+    for name in failed:
+        say(f"sweep: {name} failed; see {root / 'logs' / (name + '.log')}")
+    dirs = [root / spec["name"] for spec in grid(tasks, methods, betas, seeds)
+            if (root / spec["name"] / "metrics.jsonl").exists()]
+    table = summary_table(dirs)
+    (root / "summary.md").write_text(table + "\n")
+    say(table)
+    if dirs:
+        plot([str(d) for d in dirs], str(root / "curves.png"))
+    return {"ran": [j[0] for j in jobs], "skipped": skipped, "failed": failed, "summary": table}
+
+
+def summary_table(run_dirs: list[Path]) -> str:
+    """Final and best evaluation return per task/method/β, mean ± std over seeds."""
+    groups = defaultdict(list)
+    for d in run_dirs:
+        run = read_run(d)
+        if len(run["returns"]):
+            groups[group_key(run["config"])].append(run)
+    lines = ["| task | method | β | seeds | env steps | final return | best return |", "|-|-|-|-|-|-|-|"]
+    for key in sorted(groups, key=str):
+        runs = groups[key]
+        final = np.array([r["returns"][-1] for r in runs])
+        best = np.array([r["returns"].max() for r in runs])
+        steps = min(int(r["steps"][-1]) for r in runs)
+        lines.append(f"| {key[0]} | {key[1]} | {'-' if key[2] is None else f'{key[2]:g}'} | {len(runs)} | {steps} | "
+                     f"{final.mean():.1f} ± {final.std():.1f} | {best.mean():.1f} ± {best.std():.1f} |")
+    return "\n".join(lines)
+
+
 # --- CLI ----------------------------------------------------------------------------------------
 
 def main(argv=None) -> int:
@@ -88,10 +342,46 @@ def main(argv=None) -> int:
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--out", default="curves.png", help="PNG to write")
     p.add_argument("--title", default="", help="figure title")
-    args = parser.parse_args(argv)
+    p = sub.add_parser("analyze", help="Eq. 15 similarities of a run's latent states")
+    p.add_argument("run", help="run directory")
+    p.add_argument("--out", default=None, help="histogram PNG (default: RUN/similarity.png)")
+    p.add_argument("--episodes", type=int, default=100, help="most recent stored episodes to encode")
+    p = sub.add_parser("similarity", help="offline Fig. 5a: C2RL vs CVRL world models on one dataset")
+    p.add_argument("--task", default="walker_walk")
+    p.add_argument("--episodes", type=int, default=20, help="random-policy episodes in the dataset")
+    p.add_argument("--updates", type=int, default=300, help="world-model updates per method")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", default="cpu", help="c2rl.py preset of the model and batch sizes")
+    p.add_argument("--out", default="similarity.png", help="histogram PNG")
+    p = sub.add_parser("sweep", help="a grid of runs, locally or on Ray; unknown flags go to c2rl.py")
+    p.add_argument("--tasks", nargs="+", required=True)
+    p.add_argument("--methods", nargs="+", default=["c2rl"], choices=["c2rl", "cvrl"])
+    p.add_argument("--betas", nargs="+", type=float, default=[1.5])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--logdir", default="runs/sweep", help="ROOT: one run directory per run under it")
+    p.add_argument("--parallel", type=int, default=1, help="local runs at a time")
+    p.add_argument("--ray", default=None, metavar="ADDRESS", help="run each as a Ray task ('local' starts one)")
+    args, passthrough = parser.parse_known_args(argv)
+    if passthrough and args.command != "sweep":
+        parser.error(f"unrecognized arguments: {' '.join(passthrough)}")
     try:
         if args.command == "plot":
             print(f"wrote {plot(args.runs, args.out, args.title)}")
+        elif args.command == "analyze":
+            out = Path(args.out) if args.out else Path(args.run) / "similarity.png"
+            r = analyze(Path(args.run), out, args.episodes)
+            print(f"{r['run']}: {r['episodes']} episodes, {r['bins']} bins; Eq. 15 cosine similarity")
+            for kind in ("positive", "negative"):
+                print(f"  {kind:<9} {r[kind]['mean']:.3f} ± {r[kind]['std']:.3f}  ({r[kind]['pairs']} pairs)")
+            print(f"wrote {out}")
+        elif args.command == "similarity":
+            r = similarity_experiment(args.task, args.episodes, args.updates, args.seed, args.preset, Path(args.out))
+            print(similarity_table(r))
+            print(f"wrote {args.out}")
+        else:
+            r = sweep(args.tasks, args.methods, args.betas, args.seeds, Path(args.logdir), passthrough,
+                      args.parallel, args.ray)
+            return 1 if r["failed"] else 0
     except ValueError as e:
         print(f"experiments: error: {e}", file=sys.stderr)
         return 2

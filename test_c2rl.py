@@ -812,3 +812,86 @@ def test_experiments_plot_groups_seeds_into_mean_and_std(tmp_path):
     out = tmp_path / "curves.png"
     assert experiments.main(["plot", str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# --- the paper's experiments (experiments.py) ---------------------------------------------------
+
+import experiments  # noqa: E402
+
+
+@given(st.integers(0, 2**31 - 1), st.floats(0.01, 100))
+def test_eq15_cosine_similarity_matches_the_formula_and_ignores_scale(seed, scale):
+    rng = np.random.default_rng(seed)
+    a, b = rng.normal(size=(5, 7)), rng.normal(size=(5, 7))
+    s = experiments.cosine(a, b)
+    oracle = [float(x @ y / (np.linalg.norm(x) * np.linalg.norm(y))) for x, y in zip(a, b)]
+    np.testing.assert_allclose(s, oracle, rtol=1e-9)
+    np.testing.assert_allclose(experiments.cosine(scale * a, b), s, rtol=1e-7)
+    assert (np.abs(s) <= 1 + 1e-12).all()
+    np.testing.assert_allclose(experiments.cosine(a, a), 1.0)
+
+
+def test_eq15_pairs_are_drawn_by_the_dscl_division():
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(60, 4))
+    bins, ids = rng.integers(0, 3, 60), np.repeat(np.arange(6), 10)
+    z[:, 0] = bins * 100.0 + ids  # the first coordinate encodes (bin, episode)
+    sims = experiments.pair_similarities(z, bins, ids, np.random.default_rng(1), pairs=500)
+    assert len(sims["positive"]) == len(sims["negative"]) == 500
+    i, j = np.random.default_rng(1).integers(60, size=(2, 10000))
+    keep = np.flatnonzero((bins[i] == bins[j]) & (ids[i] != ids[j]))[:500]
+    np.testing.assert_allclose(sims["positive"], experiments.cosine(z[i[keep]], z[j[keep]]))
+
+
+def test_analyze_a_tiny_run_gives_finite_similarities_for_both_pair_kinds(tmp_path):
+    cfg = tiny_cfg(tmp_path, task="cartpole_swingup")  # dense rewards: many bins
+    c2rl.train(cfg, quiet=True)
+    r = experiments.analyze(Path(cfg.logdir), tmp_path / "sim.png")
+    for kind in ("positive", "negative"):
+        assert r[kind]["pairs"] > 0 and math.isfinite(r[kind]["mean"]) and math.isfinite(r[kind]["std"])
+    assert (tmp_path / "sim.png").exists()
+
+
+def test_offline_similarity_experiment_trains_both_world_models_on_one_dataset():
+    r = experiments.similarity_experiment("cartpole_swingup", episodes=3, updates=2, seed=0, preset="tiny", quiet=True)
+    for method in ("c2rl", "cvrl"):
+        for kind in ("positive", "negative"):
+            assert math.isfinite(r[method][kind]["mean"])
+    assert r["c2rl"] != r["cvrl"]
+    assert "C2RL" in experiments.similarity_table(r)
+
+
+def test_sweep_grid_gives_cvrl_no_beta_axis_and_resumes_only_interrupted_runs(tmp_path):
+    specs = experiments.grid(["reacher_easy"], ["c2rl", "cvrl"], [0.0, 1.5], [0, 1])
+    assert len(specs) == 2 * 2 + 2 and len({s["name"] for s in specs}) == 6
+    spec = specs[0]
+    cmd, status = experiments.command(spec, tmp_path, ["--preset", "tiny"])
+    assert status == "new" and cmd[-2:] == ["--logdir", str(tmp_path / spec["name"])]
+    (tmp_path / spec["name"] / "checkpoints").mkdir(parents=True)
+    torch.save({"config": {}, "agent": {}, "counters": {"finished": False}},
+               tmp_path / spec["name"] / "checkpoints" / "latest.pt")
+    cmd, status = experiments.command(spec, tmp_path, [])
+    assert status == "interrupted" and cmd[-2:] == ["--resume", str(tmp_path / spec["name"])]
+
+
+def test_sweep_of_two_tiny_runs_locally_then_skips_them(tmp_path):
+    argv = ["sweep", "--tasks", "cartpole_swingup", "--methods", "c2rl", "cvrl", "--seeds", "0",
+            "--logdir", str(tmp_path), "--parallel", "2", "--preset", "tiny", "--steps", "200"]
+    assert experiments.main(argv) == 0
+    names = ["cartpole_swingup__c2rl__beta1.5__seed0", "cartpole_swingup__cvrl__seed0"]
+    for name in names:
+        assert experiments.run_status(tmp_path / name) == "finished"
+    summary = (tmp_path / "summary.md").read_text()
+    assert "| cartpole_swingup | c2rl | 1.5 | 1 | 200 |" in summary and "| cartpole_swingup | cvrl | - | 1 | 200 |" in summary
+    assert (tmp_path / "curves.png").exists()
+    r = experiments.sweep(["cartpole_swingup"], ["c2rl", "cvrl"], [1.5], [0], tmp_path, ["--preset", "tiny"], quiet=True)
+    assert r["ran"] == [] and sorted(r["skipped"]) == sorted(names)
+
+
+def test_sweep_through_a_real_local_ray_instance(tmp_path):
+    pytest.importorskip("ray")
+    r = experiments.sweep(["reacher_easy"], ["c2rl"], [1.5], [0, 1], tmp_path,
+                          ["--preset", "tiny", "--steps", "200", "--threads", "1"], ray_address="local", quiet=True)
+    assert r["failed"] == [] and len(r["ran"]) == 2
+    for name in r["ran"]:
+        assert experiments.run_status(tmp_path / name) == "finished"
