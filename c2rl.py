@@ -8,15 +8,24 @@ reconstruction, from reward likelihood, a KL term and two contrastive losses:
     DSCL  multi-positive InfoNCE over the whole batch, positives = equal
           discretized limited return                                       (Eq. 5, 9, 10)
 
-Equation -> function:
-    Eq. 1        RSSM.img_step / RSSM.obs_step / WorldModel.reward
-    Eq. 4, 9     sscl_loss                     (SSCL term, compatibility f_θ1)
-    Eq. 5, 9     dscl_loss                     (DSCL term, compatibility f_θ2)
-    Eq. 9        world_model_loss              (the whole world-model objective)
-    Eq. 10       limited_returns, discretize_returns
+Equation -> function (the tests carry the same numbers: test_eq10_..., test_eq12_...):
+    Eq. 1        RSSM.deter_step / RSSM.prior / RSSM.obs_step / RSSM.observe, WorldModel.reward
+    Eq. 4, 9     sscl_loss on sequence_logits      (SSCL, compatibility f_θ1)
+    Eq. 5, 9     dscl_loss on batch_logits         (DSCL, compatibility f_θ2); cvrl_loss (CVRL)
+    Eq. 9        world_model_loss                  (the whole world-model objective)
+    Eq. 10       limited_returns, discretize_returns, ReturnRange (R_min / R_max)
     Eq. 11       Actor
     Eq. 12       lambda_return
-    Eq. 13, 14   behaviour_loss
+    Eq. 13, 14   behaviour_loss, update_behaviour
+    Eq. 15       experiments.py (cosine similarity of latent pairs)
+
+Readings where the paper is ambiguous (each pinned by a test):
+    - Eq. 10 is implemented as written, without -R_min in the numerator.
+    - Eq. 9's sums over t are batch-and-time means, as in CVRL's and Dreamer's code.
+    - Sec. 3 mentions MPC, Sec. 3.2 and Eq. 11-14 describe Dreamer's actor-critic in imagination;
+      we implement the latter, which is what the paper's equations and CVRL's code do.
+    - The InfoNCE denominators include the positive itself (an anchor is always its own positive).
+    - Free nats clamp the batch-mean KL, as Dreamer v1 does.
 
 Dimension legend: T sequence length, B batch, N = T·B flattened samples, H imagination
 horizon, A action size, E embedding size, D compatibility size, F = stoch + deter feature size.
