@@ -7,7 +7,6 @@ measured fp32 matmul rate. Medians over several repetitions after a warm-up.
 """
 import argparse
 import json
-import os
 import platform
 import resource
 import time
@@ -93,7 +92,7 @@ def main():
     args = p.parse_args()
     device = c2rl.resolve_device(args.device)
     c2rl.keep_freed_memory()
-    threads = os.cpu_count()
+    threads = c2rl.cpu_cores()
     torch.set_num_threads(threads)
     torch.manual_seed(0)
 

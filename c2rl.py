@@ -721,6 +721,11 @@ def seed_everything(seed: int, deterministic: bool):
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
 
 
+def cpu_cores() -> int:
+    """Cores this process may run on (a container's share, not the host's count)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
@@ -944,7 +949,7 @@ def train(cfg: Config, quiet: bool = False) -> dict:
     if ckpt is None and (logdir / "checkpoints" / "latest.pt").exists():
         raise ValueError(f"--logdir {logdir} already holds a run; continue it with --resume {logdir}")
     keep_freed_memory()
-    torch.set_num_threads(cfg.threads or os.cpu_count())
+    torch.set_num_threads(cfg.threads or cpu_cores())
     seed_everything(cfg.seed, cfg.deterministic)
     backgrounds = {"train": None, "test": None}
     if cfg.background == "natural":  # before anything is written: a bad video directory leaves no run

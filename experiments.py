@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 from collections import defaultdict
@@ -25,6 +24,9 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+import torch
+
+import c2rl
 
 HERE = Path(__file__).resolve().parent
 
@@ -101,8 +103,6 @@ def encode_episodes(agent, cfg, episodes: list[dict], r_low: float, r_high: floa
 
     z_t = [E q(s_t | h_t, e_t), h_t]: the posterior mean rather than a sample, so the similarity
     does not depend on sampling noise."""
-    import torch
-    import c2rl
     feats, bins, ids = [], [], []
     with torch.no_grad():
         for i, ep in enumerate(episodes):
@@ -140,8 +140,6 @@ def summarize(sims: dict) -> dict:
 
 
 def load_agent(run_dir: Path):
-    import torch
-    import c2rl
     ckpt = c2rl.load_checkpoint(run_dir)
     cfg = c2rl.Config(**ckpt["config"])
     action_dim = ckpt["agent"]["actor.net.8.weight"].shape[0] // 2
@@ -151,7 +149,6 @@ def load_agent(run_dir: Path):
 
 
 def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, seed: int = 0) -> dict:
-    import c2rl
     agent, cfg, ckpt = load_agent(run_dir)
     files = c2rl.episode_files(Path(run_dir) / "episodes")[-max_episodes:]
     if len(files) < 2:
@@ -162,7 +159,7 @@ def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, see
             episodes.append({k: ep[k] for k in ("obs", "action", "reward")})
     low, high = ckpt["return_range"]
     if not np.isfinite(low):  # never trained: the range of the stored episodes
-        all_limited = np.concatenate([c2rl.limited_returns(__import__("torch").from_numpy(e["reward"]),
+        all_limited = np.concatenate([c2rl.limited_returns(torch.from_numpy(e["reward"]),
                                                            cfg.return_window).numpy() for e in episodes])
         low, high = float(all_limited.min()), float(all_limited.max())
     z, bins, ids = encode_episodes(agent, cfg, episodes, low, high)
@@ -198,8 +195,6 @@ def similarity_experiment(task: str, episodes: int, updates: int, seed: int, pre
                           out: Path | None = None, quiet: bool = False) -> dict:
     """Offline Fig. 5a: a fixed random-policy dataset, the world model alone trained for `updates`
     steps with C2RL and with CVRL from the same seed, then Eq. 15 on the same dataset for both."""
-    import torch
-    import c2rl
     c2rl.keep_freed_memory()
     base = {**c2rl.presets(preset, task), "task": task, "preset": preset, "seed": seed}
     cfg0 = c2rl.Config(**base)
@@ -254,7 +249,6 @@ def grid(tasks, methods, betas, seeds) -> list[dict]:
 
 def run_status(run_dir: Path) -> str:
     """'finished', 'interrupted' (a checkpoint to resume) or 'new'."""
-    import c2rl
     try:
         return "finished" if c2rl.load_checkpoint(run_dir)["counters"]["finished"] else "interrupted"
     except ValueError:
@@ -279,7 +273,7 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
     root.mkdir(parents=True, exist_ok=True)
     (root / "logs").mkdir(exist_ok=True)
     if "--threads" not in passthrough:  # share the cores between concurrent runs
-        passthrough = [*passthrough, "--threads", str(max(1, (os.cpu_count() or 1) // max(1, parallel)))]
+        passthrough = [*passthrough, "--threads", str(max(1, c2rl.cpu_cores() // max(1, parallel)))]
     jobs, skipped = [], []
     for spec in grid(tasks, methods, betas, seeds):
         cmd, status = command(spec, root, passthrough)

@@ -5,6 +5,7 @@ Tests are named after the equation they check (test_eq10_..., test_eq12_...)."""
 import json
 import math
 import os
+import pickle
 import subprocess
 import sys
 from pathlib import Path
@@ -630,8 +631,7 @@ def test_natural_bad_inputs_are_one_clear_error(tmp_path):
     with pytest.raises(natural_bg.VideoSourceError, match="no video"):
         natural_bg.load_source(tmp_path, 64, "train", quiet=True)  # empty
     with open(tmp_path / "natural_train.pkl", "wb") as f:
-        c2rl_pickle = __import__("pickle")
-        c2rl_pickle.dump(np.zeros((4, 64, 64)), f)
+        pickle.dump(np.zeros((4, 64, 64)), f)
     with pytest.raises(natural_bg.VideoSourceError, match="videos, frames, C, H, W"):
         natural_bg.load_source(tmp_path, 64, "train", quiet=True)
     (tmp_path / "natural_train.pkl").unlink()
