@@ -125,7 +125,7 @@ class Config:
 
 def presets(name: str, task: str) -> dict:
     """Overrides of Config for a preset; the paper preset is the dataclass itself (Sec. 4.1)."""
-    domain = task_parts(task)[0] if "_" in task else task
+    domain = task_parts(task)[0]
     if name == "paper":
         return {"return_window": 60} if task == "ball_in_cup_catch" else {}
     if name == "cpu":  # learns on a 2-core CPU within 90 minutes (README: what it changes and why)
