@@ -716,9 +716,10 @@ def seed_everything(seed: int, deterministic: bool):
     torch.manual_seed(seed)
     np.random.seed(seed)  # only third-party code reads the global generator; ours take their own
     if deterministic:
-        torch.use_deterministic_algorithms(True)
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # before cuBLAS is first used
+        # warn_only: a CUDA kernel without a deterministic version warns instead of stopping the run
+        torch.use_deterministic_algorithms(True, warn_only=True)
         torch.backends.cudnn.benchmark = False
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
 
 
 def cpu_cores() -> int:
