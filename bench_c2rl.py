@@ -45,17 +45,6 @@ def matmul_rate(device, n: int = 2048, repeats: int = 5) -> float:
     return 2 * n ** 3 / median_time(lambda: a @ b, repeats, device)
 
 
-def relu_backward_seconds(device, repeats: int = 3) -> tuple[float, float]:
-    """PyTorch's functional threshold_backward vs writing into a fresh buffer, on the encoder's
-    largest activation at paper size ([2500, 32, 31, 31], channels_last)."""
-    g = torch.randn(2500, 32, 31, 31, device=device).contiguous(memory_format=torch.channels_last)
-    out = torch.relu(torch.randn_like(g))
-    functional = median_time(lambda: torch.ops.aten.threshold_backward(g, out, 0), repeats, device)
-    into = median_time(lambda: torch.ops.aten.threshold_backward.grad_input(
-        g, out, 0, grad_input=torch.empty_like(out)), repeats, device)
-    return functional, into
-
-
 def collection_rates(task: str, fast_render: bool, device, steps: int = 200) -> tuple[float, float]:
     """Agent steps/s of the collection loop (policy + environment) and of the bare environment."""
     cfg = c2rl.Config(task=task, fast_render=fast_render)
@@ -107,8 +96,6 @@ def main():
         r[f"update_gflop_{preset}"] = update_flops(cfg, device) / 1e9
     r["matmul_gflops"] = matmul_rate(device) / 1e9
     r["update_share_of_matmul_rate_paper"] = r["update_gflop_paper"] / r["update_s_paper"] / r["matmul_gflops"]
-    if device.type == "cpu":
-        r["relu_backward_s_functional"], r["relu_backward_s_into_buffer"] = relu_backward_seconds(device)
     for fast in (False, True):
         collect, bare = collection_rates(args.task, fast, device)
         suffix = "_fast_render" if fast else ""
@@ -138,9 +125,6 @@ def main():
             ("replay", f"{r['replay_bytes_per_frame']:.0f} B/frame",
              f"{r['replay_over_raw_uint8']:.4f} x raw uint8 64x64x3"),
             ("peak RSS", f"{r['peak_rss_gb']:.2f} GiB", "")]
-    if "relu_backward_s_functional" in r:
-        rows.append(("ReLU backward, largest activation", f"{r['relu_backward_s_into_buffer']:.3f} s",
-                     f"functional threshold_backward {r['relu_backward_s_functional']:.3f} s"))
     for name, value, detail in rows:
         print(f"  {name:<34} {value:>16}   {detail}")
 

@@ -270,9 +270,10 @@ def mlp(inp: int, width: int, layers: int, out: int) -> nn.Sequential:
 
 
 class _ReLU(torch.autograd.Function):
-    """ReLU with the same values and gradients as F.relu, in place on the conv output, whose backward
-    writes into a preallocated buffer: PyTorch's functional threshold_backward runs ~4x slower on large
-    CPU activations (measured in bench_c2rl.py), and the encoder's ReLUs are a third of its backward."""
+    """F.relu's values and gradients, in place on the conv output, with a backward that writes into
+    a buffer it allocates itself. At paper size on 2 CPU threads the world-model step measured
+    1.8 s with it and 2.3-2.4 s with F.relu (interleaved runs), the ReLU backward of the encoder's
+    large activations being where the difference lies."""
 
     @staticmethod
     def forward(ctx, x):
