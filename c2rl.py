@@ -596,13 +596,11 @@ class Replay:
     def __init__(self, rng: np.random.Generator, return_window: int):
         self.rng, self.M = rng, return_window
         self.episodes: list[dict] = []
-        self.steps = 0
 
     def add(self, episode: dict):
         episode = {k: np.asarray(v) for k, v in episode.items()}
         episode["limited"] = limited_returns(torch.from_numpy(episode["reward"]), self.M).numpy()
         self.episodes.append(episode)
-        self.steps += len(episode["reward"])
 
     def sample(self, batch: int, length: int) -> dict:
         """-> dict of [B, T, ...] numpy arrays from uniformly drawn episodes and start steps."""
@@ -907,7 +905,7 @@ class Run:
                 "eval_bg": self.eval_env.bg_rng}
 
     def state_dict(self) -> dict:
-        cuda = [t for t in torch.cuda.get_rng_state_all()] if self.device.type == "cuda" else []
+        cuda = torch.cuda.get_rng_state_all() if self.device.type == "cuda" else []
         tasks = {}
         for name, env in (("env", self.env), ("eval", self.eval_env)):
             kind, keys, pos, has_gauss, cached = env.env.task.random.get_state()
@@ -1137,6 +1135,9 @@ def main(argv=None) -> int:
     except Interrupted as e:
         print(f"c2rl: interrupted by {e}", file=sys.stderr)
         return 130
+    if summary.get("already_finished"):
+        print(f"c2rl: {summary['logdir']} already finished its {summary['env_steps']} env steps")
+        return 0
     print(f"c2rl: done | eval_return {summary['eval_return']:.1f} | {summary['env_steps']} env steps | "
           f"{summary['seconds'] / 60:.1f} min | {summary['logdir']}")
     return 0
