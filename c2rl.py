@@ -650,10 +650,14 @@ class DMCEnv:
             model.mat_reflectance[:] = 0
         self.background, self.bg_rng = background, np.random.default_rng(seed)
         self.t = 0
+        self._camera = None
 
     def render(self) -> np.ndarray:
-        frame = self.env.physics.render(self.size, self.size, camera_id=self.camera)
-        frame = np.ascontiguousarray(frame)  # MuJoCo's frame is a flipped view
+        if self._camera is None:  # one Camera for the run: physics.render builds one per frame
+            # (measured 17.7 -> 15.3 ms per reacher frame, identical pixels)
+            from dm_control.mujoco.engine import Camera
+            self._camera = Camera(self.env.physics, self.size, self.size, camera_id=self.camera)
+        frame = np.ascontiguousarray(self._camera.render())  # MuJoCo's frame is a flipped view
         if self.background is not None:
             import natural_bg
             mask = natural_bg.background_mask(self.env.physics, self.size, self.size, self.camera)
