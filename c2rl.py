@@ -916,7 +916,8 @@ class Run:
             tasks[name] = [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached]
         return {"agent": self.agent.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in self.opts.items()},
-                "config": dataclasses.asdict(self.cfg), "counters": dict(self.counters),
+                "config": dataclasses.asdict(self.cfg), "action_dim": self.env.action_dim,
+                "counters": dict(self.counters),
                 "schedule": [self.should_train.last, self.should_eval.last],
                 "return_range": [self.returns.low, self.returns.high],
                 "rng": {"torch": torch.get_rng_state(), "cuda": cuda, "task": tasks,

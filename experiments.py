@@ -142,8 +142,7 @@ def summarize(sims: dict) -> dict:
 def load_agent(run_dir: Path):
     ckpt = c2rl.load_checkpoint(run_dir)
     cfg = c2rl.Config(**ckpt["config"])
-    action_dim = ckpt["agent"]["actor.net.8.weight"].shape[0] // 2
-    agent = c2rl.Agent(cfg, action_dim)
+    agent = c2rl.Agent(cfg, ckpt["action_dim"])
     agent.load_state_dict(ckpt["agent"])
     return agent.eval(), cfg, ckpt
 
@@ -159,9 +158,11 @@ def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, see
             episodes.append({k: ep[k] for k in ("obs", "action", "reward")})
     low, high = ckpt["return_range"]
     if not np.isfinite(low):  # never trained: the range of the stored episodes
-        all_limited = np.concatenate([c2rl.limited_returns(torch.from_numpy(e["reward"]),
-                                                           cfg.return_window).numpy() for e in episodes])
-        low, high = float(all_limited.min()), float(all_limited.max())
+        replay, returns = c2rl.Replay(np.random.default_rng(seed), cfg.return_window), c2rl.ReturnRange()
+        for ep in episodes:
+            replay.add(ep)
+            returns.update(replay.episodes[-1]["limited"])
+        low, high = returns.low, returns.high
     z, bins, ids = encode_episodes(agent, cfg, episodes, low, high)
     sims = pair_similarities(z, bins, ids, np.random.default_rng(seed))
     result = {"run": str(run_dir), "episodes": len(episodes), "bins": int(len(np.unique(bins))),
