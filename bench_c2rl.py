@@ -77,8 +77,12 @@ def main():
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--device", default="cpu", help="cpu | cuda")
     p.add_argument("--repeats", type=int, default=3, help="timed repetitions per figure")
+    p.add_argument("--warmup", type=int, default=8,
+                   help="untimed updates first (the heap stops growing after ~7 paper-size updates)")
     p.add_argument("--task", default="reacher_easy", help="task of the collection figures")
     args = p.parse_args()
+    if args.repeats < 1 or args.warmup < 0:
+        p.error("--repeats must be >= 1 and --warmup >= 0")
     device = c2rl.resolve_device(args.device)
     c2rl.keep_freed_memory()
     threads = c2rl.cpu_cores()
@@ -91,7 +95,7 @@ def main():
     for preset in ("paper", "cpu"):
         cfg = c2rl.Config(**{**c2rl.presets(preset, "reacher_easy"), "preset": preset})
         agent = c2rl.Agent(cfg, 2).to(device)
-        wm, beh = c2rl.time_update(agent, cfg, device, repeats=args.repeats)
+        wm, beh = c2rl.time_update(agent, cfg, device, repeats=args.repeats, warmup=args.warmup)
         r[f"world_model_s_{preset}"], r[f"behaviour_s_{preset}"], r[f"update_s_{preset}"] = wm, beh, wm + beh
         r[f"update_gflop_{preset}"] = update_flops(cfg, device) / 1e9
     r["matmul_gflops"] = matmul_rate(device) / 1e9
@@ -110,7 +114,7 @@ def main():
     if args.json:
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}))
         return
-    print(f"c2rl benchmark on {r['machine']} ({device}), medians of {args.repeats} after warm-up")
+    print(f"c2rl benchmark on {r['machine']} ({device}), medians of {args.repeats} after {args.warmup} warm-up updates")
     rows = [("update, paper (50 x 50)", f"{r['update_s_paper']:.2f} s",
              f"world model {r['world_model_s_paper']:.2f} s + behaviour {r['behaviour_s_paper']:.2f} s"),
             ("update, cpu preset", f"{r['update_s_cpu']:.2f} s",

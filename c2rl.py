@@ -269,25 +269,6 @@ def mlp(inp: int, width: int, layers: int, out: int) -> nn.Sequential:
     return nn.Sequential(*mods, nn.Linear(size, out))
 
 
-class _ReLU(torch.autograd.Function):
-    """F.relu's values and gradients, in place on the conv output, with a backward that writes into
-    a buffer it allocates itself. At paper size on 2 CPU threads the world-model step measured
-    1.8 s with it and 2.3-2.4 s with F.relu (interleaved runs), the ReLU backward of the encoder's
-    large activations being where the difference lies."""
-
-    @staticmethod
-    def forward(ctx, x):
-        x.relu_()
-        ctx.mark_dirty(x)
-        ctx.save_for_backward(x)
-        return x
-
-    @staticmethod
-    def backward(ctx, grad):
-        (out,) = ctx.saved_tensors
-        return torch.ops.aten.threshold_backward.grad_input(grad, out, 0, grad_input=torch.empty_like(out))
-
-
 class Encoder(nn.Module):
     """4 conv layers (d, 2d, 4d, 8d channels, kernel 4, stride 2, ReLU): 64x64x3 -> 32d (1024)."""
 
@@ -305,7 +286,7 @@ class Encoder(nn.Module):
         lead = obs.shape[:-3]
         x = obs.reshape(-1, *obs.shape[-3:]).permute(0, 3, 1, 2).float() / 255 - 0.5  # [n, 3, H, W]
         for conv in self.convs:
-            x = _ReLU.apply(conv(x))
+            x = F.relu(conv(x))
         return x.flatten(1).reshape(*lead, self.out_size)
 
 
@@ -687,15 +668,17 @@ class DMCEnv:
 # --- training loop ------------------------------------------------------------------------------
 
 def keep_freed_memory():
-    """Ask glibc to serve every allocation from the heap and never trim it (M_MMAP_MAX = 0,
-    M_TRIM_THRESHOLD = 1 GiB). Otherwise each multi-MB activation of an update is a fresh mmap that
-    page-faults in again: measured 3.3 s instead of 4.3-5.0 s per paper-size update on 2 CPU cores,
-    at ~0.7 GB more peak RSS. A no-op where libc has no mallopt."""
+    """Ask glibc to serve every allocation from the heap and never give it back to the kernel
+    (M_MMAP_MAX = 0, M_TRIM_THRESHOLD = -1). Otherwise the multi-MB activations of an update are
+    fresh pages that fault in again on every update: with trimming at 1 GiB a paper-size update still
+    faulted 0.1-1 GB in on most updates; with none, the heap stops growing after ~7 updates and an
+    update faults nothing (world model 1.9 -> 1.5 s on 2 CPU cores), at the same ~3.4 GiB peak RSS.
+    A no-op where libc has no mallopt."""
     try:
         import ctypes
         libc = ctypes.CDLL("libc.so.6")
         libc.mallopt(-4, 0)  # M_MMAP_MAX
-        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
+        libc.mallopt(-1, -1)  # M_TRIM_THRESHOLD: -1 disables trimming
     except (OSError, AttributeError):
         pass
 
@@ -819,15 +802,16 @@ def synthetic_batch(cfg: Config, action_dim: int, device) -> dict:
             "bins": torch.randint(0, cfg.return_bins, (T, B), device=device)}
 
 
-def time_update(agent: Agent, cfg: Config, device, repeats: int = 1) -> tuple[float, float]:
-    """Seconds of one world-model and one behaviour update on a synthetic batch; restores every
-    parameter and RNG afterwards, so a timed run trains exactly like an untimed one."""
+def time_update(agent: Agent, cfg: Config, device, repeats: int = 1, warmup: int = 1) -> tuple[float, float]:
+    """Median seconds of a world-model and a behaviour update on a synthetic batch, after `warmup`
+    untimed updates; restores every parameter and RNG afterwards, so a timed run trains exactly like
+    an untimed one."""
     saved = copy.deepcopy(agent.state_dict())
     opts = make_optimizers(agent, cfg)
     wm_s, beh_s = [], []
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         batch = synthetic_batch(cfg, agent.action_dim, device)
-        for _ in range(repeats + 1):  # the first is warm-up
+        for _ in range(warmup + repeats):
             t0 = time.perf_counter()
             _, post = update_world_model(agent, opts, batch, cfg)
             sync(device); t1 = time.perf_counter()
@@ -835,7 +819,7 @@ def time_update(agent: Agent, cfg: Config, device, repeats: int = 1) -> tuple[fl
             sync(device); t2 = time.perf_counter()
             wm_s.append(t1 - t0); beh_s.append(t2 - t1)
     agent.load_state_dict(saved)
-    return float(np.median(wm_s[1:])), float(np.median(beh_s[1:]))
+    return float(np.median(wm_s[warmup:])), float(np.median(beh_s[warmup:]))
 
 
 def sync(device):
