@@ -45,23 +45,25 @@ def matmul_rate(device, n: int = 2048, repeats: int = 5) -> float:
     return 2 * n ** 3 / median_time(lambda: a @ b, repeats, device)
 
 
-def collection_rates(task: str, fast_render: bool, device, steps: int = 200) -> tuple[float, float]:
-    """Agent steps/s of the collection loop (policy + environment) and of the bare environment."""
+def collection_rates(task: str, fast_render: bool, device, repeats: int, steps: int = 200) -> tuple[float, float]:
+    """Agent steps/s of the collection loop (policy + environment) and of the bare environment
+    (step + render, random actions): medians over `repeats` interleaved episodes of each."""
     cfg = c2rl.Config(task=task, fast_render=fast_render)
     env = c2rl.DMCEnv(task, 0, cfg.action_repeat, steps * cfg.action_repeat, 64, 0, fast_render)
     agent = c2rl.Agent(cfg, env.action_dim).to(device)
     rng = np.random.default_rng(0)
     c2rl.run_episode(env, agent, device, True, 0.3)  # warm-up: GL context, first kernels
-
-    t0 = time.perf_counter()
-    ep = c2rl.run_episode(env, agent, device, True, 0.3)
-    collect = (len(ep["reward"]) - 1) / (time.perf_counter() - t0)
-    env.reset()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        env.step(rng.uniform(-1, 1, env.action_dim))
-    bare = steps / (time.perf_counter() - t0)
-    return collect, bare
+    collect, bare = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ep = c2rl.run_episode(env, agent, device, True, 0.3)
+        collect.append((len(ep["reward"]) - 1) / (time.perf_counter() - t0))
+        env.reset()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            env.step(rng.uniform(-1, 1, env.action_dim))
+        bare.append(steps / (time.perf_counter() - t0))
+    return float(np.median(collect)), float(np.median(bare))
 
 
 def replay_bytes_per_frame() -> float:
@@ -101,7 +103,7 @@ def main():
     r["matmul_gflops"] = matmul_rate(device) / 1e9
     r["update_share_of_matmul_rate_paper"] = r["update_gflop_paper"] / r["update_s_paper"] / r["matmul_gflops"]
     for fast in (False, True):
-        collect, bare = collection_rates(args.task, fast, device)
+        collect, bare = collection_rates(args.task, fast, device, args.repeats)
         suffix = "_fast_render" if fast else ""
         r[f"collect_steps_per_s{suffix}"], r[f"env_steps_per_s{suffix}"] = collect, bare
         r[f"collect_over_env{suffix}"] = collect / bare
