@@ -77,7 +77,7 @@ def replay_bytes_per_frame() -> float:
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--device", default="cpu", help="cpu | cuda")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="cpu | cuda")
     p.add_argument("--repeats", type=int, default=3, help="timed repetitions per figure")
     p.add_argument("--warmup", type=int, default=8,
                    help="untimed updates first (the heap stops growing after ~7 paper-size updates)")
@@ -85,7 +85,10 @@ def main():
     args = p.parse_args()
     if args.repeats < 1 or args.warmup < 0:
         p.error("--repeats must be >= 1 and --warmup >= 0")
-    device = c2rl.resolve_device(args.device)
+    try:
+        device = c2rl.resolve_device(args.device)
+    except ValueError as e:
+        p.error(str(e))
     c2rl.keep_freed_memory()
     threads = c2rl.cpu_cores()
     torch.set_num_threads(threads)
