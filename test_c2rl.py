@@ -472,6 +472,32 @@ def test_every_counts_due_intervals():
     assert [every(s) for s in (0, 400, 1000, 1200, 2600)] == [1, 0, 2, 0, 3]
 
 
+_RSS_AFTER_FREE = """
+import os, sys, torch
+sys.path.insert(0, sys.argv[1])
+import c2rl
+if sys.argv[2] == "keep":
+    c2rl.keep_freed_memory()
+def rss_mb():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+before = rss_mb()
+x = torch.ones(64 * 2 ** 18)  # 64 MB, as one activation of an update
+del x
+print(rss_mb() - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_kept_heap_holds_a_freed_64mb_activation_for_the_next_update():
+    def kept_mb(mode):
+        r = subprocess.run([sys.executable, "-c", _RSS_AFTER_FREE, str(HERE), mode], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        return float(r.stdout)
+    assert kept_mb("default") < 16  # glibc unmaps it at once: the next update faults it in again
+    assert kept_mb("keep") > 60
+
+
 # --- config and CLI -----------------------------------------------------------------------------
 
 def test_presets_override_and_explicit_flags_win():
