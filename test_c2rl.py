@@ -441,6 +441,27 @@ def test_eq13_the_actor_step_uses_the_actor_loss_alone():
         torch.testing.assert_close(a, b)
 
 
+HOST_READS = ("item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__")
+
+
+@pytest.mark.parametrize("method", ["c2rl", "cvrl"])
+def test_the_update_never_reads_a_tensor_back_to_the_host(method, monkeypatch):
+    """On CUDA each of these waits for the device; the update leaves its metrics as tensors."""
+    agent, cfg = small_agent(method=method)
+    opts = c2rl.make_optimizers(agent, cfg)
+    batch = small_batch(cfg)
+    for name in HOST_READS:
+        def guarded(self, *args, _orig=getattr(torch.Tensor, name), _name=name, **kwargs):
+            if sys._getframe(1).f_code.co_filename == c2rl.__file__:
+                raise AssertionError(f"c2rl.py reads a tensor back with {_name} inside the update")
+            return _orig(self, *args, **kwargs)
+        monkeypatch.setattr(torch.Tensor, name, guarded)
+    metrics, post = c2rl.update_world_model(agent, opts, batch, cfg)
+    metrics.update(c2rl.update_behaviour(agent, opts, post, cfg))
+    monkeypatch.undo()
+    assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and torch.isfinite(v) for v in metrics.values())
+
+
 # --- replay, scheduling -------------------------------------------------------------------------
 
 def test_replay_sequences_come_from_one_episode_and_frames_stay_uint8():
