@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -70,13 +71,16 @@ def arg(default, help):
 @dataclass
 class Config:
     task: str = arg("reacher_easy", "dm_control suite task as domain_task, e.g. walker_walk")
-    preset: str = arg("paper", "paper | cpu | tiny: hyperparameter set; explicit flags override it")
+    preset: str = arg("auto", "auto | paper | cpu | tiny: hyperparameter set; explicit flags override "
+                              "it (auto: paper on a CUDA device, cpu on a CPU)")
     method: str = arg("c2rl", "c2rl (SSCL + β·DSCL) or cvrl (one InfoNCE over the whole batch)")
     seed: int = arg(0, "seed for torch, the replay sampler, exploration and the environment")
     device: str = arg("auto", "auto | cpu | cuda (auto picks CUDA when present)")
     threads: int = arg(0, "torch CPU threads (0: one per core)")
     logdir: str = arg("", "run directory (empty: runs/{task}__{method}__seed{seed}__{time})")
     deterministic: bool = arg(False, "deterministic algorithms everywhere (slower on GPU)")
+    precision: str = arg("auto", "auto | bf16 | fp32: compute precision of the networks (auto: bf16 "
+                                 "where the device has bf16 units, else fp32); weights stay fp32")
     # environment
     steps: int = arg(1_000_000, "total environment steps (after action repeat) to train for")
     action_repeat: int = arg(2, "environment steps per agent action")
@@ -94,7 +98,8 @@ class Config:
     stoch_size: int = arg(30, "Gaussian stochastic state s_t")
     hidden_size: int = arg(200, "RSSM hidden layer width")
     reward_size: int = arg(400, "reward head width (two ELU layers)")
-    compat_size: int = arg(200, "compatibility embedding width of f_θ1 and f_θ2")
+    compat_size: int = arg(200, "f_θ1, f_θ2: width of the state branch and of the score space (CVRL's hz)")
+    compat_obs_size: int = arg(400, "f_θ1, f_θ2: first layer of the observation branch (CVRL's hx)")
     free_nats: float = arg(3.0, "KL(posterior || prior) below this is not penalised")
     beta: float = arg(1.5, "β, weight of DSCL in Eq. 9")
     return_window: int = arg(10, "M, rewards summed into a limited return (Eq. 10); paper 60 on cup")
@@ -106,6 +111,8 @@ class Config:
     discount: float = arg(0.99, "γ")
     lam: float = arg(0.95, "λ of the TD(λ) return (Eq. 12)")
     expl_noise: float = arg(0.3, "std of Gaussian noise added to actions while collecting")
+    plan_lr: float = arg(0.003, "step size of the one gradient-ascent step on the first imagined "
+                                "action at every acting step (Sec. 3, CVRL's MPC); 0: the plain actor")
     # optimisation
     model_lr: float = arg(6e-4, "Adam learning rate of the world model")
     actor_lr: float = arg(8e-5, "Adam learning rate of the actor")
@@ -126,6 +133,8 @@ class Config:
 def presets(name: str, task: str) -> dict:
     """Overrides of Config for a preset; the paper preset is the dataclass itself (Sec. 4.1)."""
     domain = task_parts(task)[0]
+    if name == "auto":
+        raise ValueError("preset auto is resolved by auto_preset before presets() is called")
     if name == "paper":
         return {"return_window": 60} if task == "ball_in_cup_catch" else {}
     if name == "cpu":  # learns on a 2-core CPU within 90 minutes (README: what it changes and why)
@@ -136,11 +145,18 @@ def presets(name: str, task: str) -> dict:
                 "steps": 100_000, "eval_every": 5000, "eval_episodes": 5}
     if name == "tiny":  # seconds per run: for tests only
         return {"cnn_depth": 4, "deter_size": 16, "stoch_size": 4, "hidden_size": 16,
-                "reward_size": 16, "compat_size": 8, "actor_size": 16, "value_size": 16,
+                "reward_size": 16, "compat_size": 8, "compat_obs_size": 8, "actor_size": 16, "value_size": 16,
                 "horizon": 3, "batch_size": 3, "seq_len": 8, "prefill": 100, "steps": 300,
                 "train_every": 100, "train_steps": 2, "eval_every": 200, "eval_episodes": 1,
                 "time_limit": 100, "fast_render": True}
     raise ValueError(f"unknown preset {name!r} (choose paper, cpu or tiny)")
+
+
+def auto_preset(device: str) -> tuple[str, str]:
+    """--preset auto: the paper's sizes on a CUDA device, the cpu preset elsewhere -> (preset, why)."""
+    if device == "cuda" or (device == "auto" and torch.cuda.is_available()):
+        return "paper", "a CUDA device; --preset cpu for the small model"
+    return "cpu", "no CUDA device; --preset paper for the paper's sizes"
 
 
 def task_parts(task: str) -> tuple[str, str]:
@@ -161,6 +177,8 @@ def validate(cfg: Config) -> None:
     task_parts(cfg.task)
     checks = [
         (cfg.method in ("c2rl", "cvrl"), f"--method must be c2rl or cvrl, not {cfg.method!r}"),
+        (cfg.precision in ("auto", "bf16", "fp32"), f"--precision must be auto, bf16 or fp32, not {cfg.precision!r}"),
+        (cfg.plan_lr >= 0, f"--plan-lr must be >= 0, got {cfg.plan_lr}"),
         (cfg.device in ("auto", "cpu", "cuda"), f"--device must be auto, cpu or cuda, not {cfg.device!r}"),
         (cfg.background in ("standard", "natural"), f"--background must be standard or natural, not {cfg.background!r}"),
         (not cfg.video_dir or cfg.background == "natural", "--video-dir needs --background natural"),
@@ -177,7 +195,7 @@ def validate(cfg: Config) -> None:
         (cfg.camera >= 0, f"--camera must be >= 0, got {cfg.camera}"),
     ]
     for name in ("steps", "action_repeat", "time_limit", "cnn_depth", "deter_size", "stoch_size",
-                 "hidden_size", "reward_size", "compat_size", "actor_size", "value_size", "horizon",
+                 "hidden_size", "reward_size", "compat_size", "compat_obs_size", "actor_size", "value_size", "horizon",
                  "batch_size", "seq_len", "train_every", "train_steps", "eval_every",
                  "eval_episodes", "model_lr", "actor_lr", "value_lr"):
         value = getattr(cfg, name)
@@ -261,6 +279,12 @@ def kl_normal(mean_q, std_q, mean_p, std_p) -> torch.Tensor:
 
 # --- networks -----------------------------------------------------------------------------------
 
+def full(x: torch.Tensor) -> torch.Tensor:
+    """bf16 / fp16 -> float32 (float32 and float64 pass unchanged): where a head's output feeds a
+    reduction under mixed precision."""
+    return x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
+
+
 def mlp(inp: int, width: int, layers: int, out: int) -> nn.Sequential:
     mods, size = [], inp
     for _ in range(layers):
@@ -308,7 +332,7 @@ class RSSM(nn.Module):
 
     @staticmethod
     def _gaussian(stats: torch.Tensor):
-        mean, std = stats.chunk(2, -1)
+        mean, std = full(stats).chunk(2, -1)  # float32: the KL and the samples are reductions' inputs
         return mean, F.softplus(std) + 0.1  # std = softplus + 0.1 (Dreamer v1)
 
     def deter_step(self, deter, stoch, action) -> torch.Tensor:
@@ -347,12 +371,19 @@ class RSSM(nn.Module):
 
 
 class Compatibility(nn.Module):
-    """log f_θ(o, z) = g(z)ᵀ k(e(o)); g, k two dense layers with ELU (CVRL's form)."""
+    """log f_θ(o, z) = g(z)ᵀ k(e(o)), CVRL's ContrastiveObsModel: state branch g = Dense(size, elu) ->
+    Dense(size, elu), observation branch k = Dense(obs_size, elu) -> Dense(size, elu), both ending in
+    ELU; the score is the dot product, in float32 (CVRL forces that layer to float32 "to avoid
+    overflow")."""
 
-    def __init__(self, feat: int, embed: int, size: int):
+    def __init__(self, feat: int, embed: int, size: int, obs_size: int):
         super().__init__()
-        self.g = mlp(feat, size, 1, size)
-        self.k = mlp(embed, size, 1, size)
+        self.g = nn.Sequential(nn.Linear(feat, size), nn.ELU(), nn.Linear(size, size), nn.ELU())
+        self.k = nn.Sequential(nn.Linear(embed, obs_size), nn.ELU(), nn.Linear(obs_size, size), nn.ELU())
+
+    def branches(self, feat, embed):
+        """-> (g(z), k(e)) in float32: bf16 rounding of the scores would shift every logsumexp."""
+        return full(self.g(feat)), full(self.k(embed))
 
 
 class WorldModel(nn.Module):
@@ -362,19 +393,23 @@ class WorldModel(nn.Module):
         E, Fs = self.encoder.out_size, cfg.stoch_size + cfg.deter_size
         self.rssm = RSSM(action_dim, E, cfg.deter_size, cfg.stoch_size, cfg.hidden_size)
         self.reward = mlp(Fs, cfg.reward_size, 2, 1)  # p(r_t | h_t, s_t) = N(mean, 1)
-        self.f1 = Compatibility(Fs, E, cfg.compat_size)  # θ1: SSCL
+        self.f1 = Compatibility(Fs, E, cfg.compat_size, cfg.compat_obs_size)  # θ1: SSCL
         # θ2: DSCL's own parameters (Sec. 3.1); CVRL has no DSCL
-        self.f2 = Compatibility(Fs, E, cfg.compat_size) if cfg.method == "c2rl" else None
+        self.f2 = Compatibility(Fs, E, cfg.compat_size, cfg.compat_obs_size) if cfg.method == "c2rl" else None
 
 
 def sequence_logits(f: Compatibility, feat, embed) -> torch.Tensor:
     """SSCL's logits inside each sequence: [T, B, F], [T, B, E] -> [B, T, T], [b, i, j] = g(z_bi)ᵀ k(e_bj)."""
-    return torch.einsum("ibd,jbd->bij", f.g(feat), f.k(embed))
+    g, k = f.branches(feat, embed)  # [T, B, D] each, float32
+    with torch.autocast(g.device.type, enabled=False):  # the scores in float32 (see Compatibility)
+        return torch.einsum("ibd,jbd->bij", g, k)
 
 
 def batch_logits(f: Compatibility, feat, embed) -> torch.Tensor:
     """Logits over the whole flattened batch: -> [N, N], [i, j] = g(z_i)ᵀ k(e_j), N = T·B."""
-    return f.g(feat.flatten(0, 1)) @ f.k(embed.flatten(0, 1)).T
+    g, k = f.branches(feat.flatten(0, 1), embed.flatten(0, 1))  # [N, D] each, float32
+    with torch.autocast(g.device.type, enabled=False):  # the scores in float32 (see Compatibility)
+        return g @ k.T
 
 
 def features(state: dict) -> torch.Tensor:
@@ -392,7 +427,8 @@ def world_model_loss(wm: WorldModel, obs, action, reward, bins, cfg: Config):
     embed = wm.encoder(obs)  # [T, B, E]
     post = wm.rssm.observe(embed, action)
     feat = features(post)  # [T, B, F]
-    loss_reward = 0.5 * ((wm.reward(feat).squeeze(-1) - reward) ** 2).mean() + 0.5 * math.log(2 * math.pi)
+    reward_mean = full(wm.reward(feat).squeeze(-1))  # [T, B]; the log-likelihood in float32
+    loss_reward = 0.5 * ((reward_mean - reward) ** 2).mean() + 0.5 * math.log(2 * math.pi)
     kl = kl_normal(post["post_mean"], post["post_std"], post["prior_mean"], post["prior_std"]).mean()
     loss_kl = kl.clamp(min=cfg.free_nats)  # free nats: no gradient below the floor
     metrics = {"loss_reward": loss_reward, "kl": kl, "loss_kl": loss_kl}
@@ -419,7 +455,7 @@ class Actor(nn.Module):
         self.raw_init_std = math.log(math.exp(5.0) - 1)  # softplus^-1(5): initial σ = 5
 
     def forward(self, feat):
-        mean, std = self.net(feat).chunk(2, -1)
+        mean, std = full(self.net(feat)).chunk(2, -1)  # float32: tanh and softplus of the heads
         return 5 * torch.tanh(mean / 5), F.softplus(std + self.raw_init_std) + 1e-4
 
     def sample(self, feat):
@@ -427,32 +463,45 @@ class Actor(nn.Module):
         return torch.tanh(mean + std * torch.randn_like(std))
 
     def mode(self, feat):
+        """The evaluation action tanh(μ): the squashed mode of the Gaussian, deterministic and free;
+        Dreamer's most likely of 100 samples of the squashed density sits at ±1 while σ is large."""
         return torch.tanh(self(feat)[0])
 
 
-def imagine(wm: WorldModel, actor: Actor, deter, stoch, horizon: int) -> torch.Tensor:
-    """Roll the prior forward from start states [N, ...] with actor samples -> features [H+1, N, F]."""
+def imagine(wm: WorldModel, actor: Actor, deter, stoch, horizon: int, first_action=None) -> torch.Tensor:
+    """Roll the prior forward from start states [N, ...] with actor samples -> features [H+1, N, F].
+
+    The actor sees stop_gradient(z), as in Dreamer's and CVRL's _imagine_ahead: its gradient flows
+    through the dynamics and the rewards, not back through the inputs of later actions.
+    first_action [N, A], when given, replaces the actor's first action (the acting step's plan)."""
     feats = [torch.cat([stoch, deter], -1)]
-    for _ in range(horizon):
-        action = actor.sample(feats[-1])
+    for t in range(horizon):
+        # detach: the actor's input is a stop-gradient (Dreamer, CVRL)
+        action = first_action if t == 0 and first_action is not None else actor.sample(feats[-1].detach())
         deter, stoch = wm.rssm.img_step(deter, stoch, action)
         feats.append(torch.cat([stoch, deter], -1))
     return torch.stack(feats)  # [H+1, N, F]
 
 
-def behaviour_loss(wm: WorldModel, actor: Actor, value: nn.Module, post: dict, cfg: Config):
-    """Eq. 12-14 on imagined trajectories from every posterior state.
+def imagined_returns(wm: WorldModel, value: nn.Module, feat: torch.Tensor, cfg: Config):
+    """Eq. 12 on imagined features [H+1, N, F] -> (λ-returns [H, N], values [H+1, N]), float32.
 
     r̂_τ = E[r | z_{τ+1}] is the reward of the transition τ -> τ+1 (the reward head predicts the
-    reward received on arriving at a state); the actor maximises the γ^τ-weighted λ-returns through
-    the dynamics (Eq. 13), the value regresses them as stop-gradient targets (Eq. 14)."""
+    reward received on arriving at a state)."""
+    reward = full(wm.reward(feat[1:]).squeeze(-1))  # [H, N]; returns and targets in float32
+    v = full(value(feat).squeeze(-1))  # [H+1, N]
+    return lambda_return(reward, v[:-1], v[-1], cfg.discount, cfg.lam), v  # [H, N], Eq. 12
+
+
+def behaviour_loss(wm: WorldModel, actor: Actor, value: nn.Module, post: dict, cfg: Config):
+    """Eq. 12-14 on imagined trajectories from every posterior state: the actor maximises the
+    γ^τ-weighted λ-returns through the dynamics (Eq. 13), the value regresses them as stop-gradient
+    targets (Eq. 14)."""
     # detach: imagination starts from the posterior but behaviour learning does not train the model
     deter = post["deter"].detach().reshape(-1, cfg.deter_size)  # [N, deter]
     stoch = post["stoch"].detach().reshape(-1, cfg.stoch_size)  # [N, stoch]
     feat = imagine(wm, actor, deter, stoch, cfg.horizon)  # [H+1, N, F]
-    reward = wm.reward(feat[1:]).squeeze(-1)  # [H, N]
-    v = value(feat).squeeze(-1)  # [H+1, N]
-    returns = lambda_return(reward, v[:-1], v[-1], cfg.discount, cfg.lam)  # [H, N], Eq. 12
+    returns, v = imagined_returns(wm, value, feat, cfg)  # [H, N], [H+1, N]
     weight = cfg.discount ** torch.arange(cfg.horizon, device=v.device, dtype=v.dtype)[:, None]  # [H, 1]
     actor_loss = -(weight * returns).mean()  # Eq. 13
     # detach: the value regresses fixed targets (Eq. 14), it must not move them
@@ -462,6 +511,23 @@ def behaviour_loss(wm: WorldModel, actor: Actor, value: nn.Module, post: dict, c
 
 # --- agent, optimisation ------------------------------------------------------------------------
 
+def keras_init(module: nn.Module) -> nn.Module:
+    """Initialise as CVRL's and Dreamer's code do (Keras' defaults): Glorot-uniform kernels of dense
+    and conv layers, zero biases, Glorot-uniform input and orthogonal recurrent kernels in the GRU.
+    (PyTorch's defaults draw the 400-wide layers' weights ~1.7x smaller.)"""
+    for m in module.modules():
+        if isinstance(m, (nn.Linear, nn.Conv2d)):
+            nn.init.xavier_uniform_(m.weight)  # fan_in and fan_out include the conv kernel's area
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.GRUCell):
+            nn.init.xavier_uniform_(m.weight_ih)
+            nn.init.orthogonal_(m.weight_hh)  # [3·deter, deter]: orthonormal columns, as Keras' [deter, 3·deter]
+            nn.init.zeros_(m.bias_ih)
+            nn.init.zeros_(m.bias_hh)
+    return module
+
+
 class Agent(nn.Module):
     def __init__(self, cfg: Config, action_dim: int):
         super().__init__()
@@ -469,26 +535,74 @@ class Agent(nn.Module):
         self.wm = WorldModel(cfg, action_dim)
         self.actor = Actor(feat, action_dim, cfg.actor_size)
         self.value = mlp(feat, cfg.value_size, 3, 1)
-        self.action_dim = action_dim
+        self.action_dim, self.cfg = action_dim, cfg
+        keras_init(self)
 
     @torch.no_grad()
     def policy(self, obs: torch.Tensor, state, explore: bool, noise: float):
-        """One acting step: obs uint8 [H, W, 3], state (deter, stoch, prev action) -> action [A], state."""
+        """One acting step: obs uint8 [H, W, 3], state (deter, stoch, prev action) -> action [A], state.
+
+        The actor's action (a sample while collecting, the mode tanh(μ) in evaluation), refined by
+        plan_action when plan_lr > 0; exploration noise is added after, as in CVRL."""
         deter, stoch, prev_action = state
         embed = self.wm.encoder(obs[None])  # [1, E]
         deter = self.wm.rssm.deter_step(deter, stoch, prev_action)
         mean, std = self.wm.rssm.obs_step(deter, self.wm.rssm.post_embed(embed))
         stoch = mean + std * torch.randn_like(std)
         feat = torch.cat([stoch, deter], -1)
+        action = self.actor.sample(feat) if explore else self.actor.mode(feat)  # [1, A]
+        if self.cfg.plan_lr > 0:
+            action = plan_action(self, deter, stoch, action, self.cfg)
         if explore:
-            action = (self.actor.sample(feat) + noise * torch.randn_like(prev_action)).clamp(-1, 1)
-        else:
-            action = self.actor.mode(feat)  # evaluation: the mean action
+            action = (action + noise * torch.randn_like(action)).clamp(-1, 1)
         return action[0], (deter, stoch, action)
 
     def initial_state(self, device):
         deter, stoch = self.wm.rssm.initial(1, device)
         return deter, stoch, torch.zeros(1, self.action_dim, device=device)
+
+
+def plan_action(agent: Agent, deter, stoch, action, cfg: Config) -> torch.Tensor:
+    """Sec. 3: C2RL acts by MPC as CVRL does (CVRL's _trajectory_optimization): imagine H steps from
+    the posterior state with `action` [N, A] first and the actor after it, then take one
+    gradient-ascent step of size plan_lr on `action` along the gradient of its λ-return (Eq. 12).
+    Clamped to the action box [-1, 1], which CVRL leaves to the environment."""
+    with torch.enable_grad():
+        action = action.detach().requires_grad_()
+        feat = imagine(agent.wm, agent.actor, deter, stoch, cfg.horizon, first_action=action)  # [H+1, N, F]
+        returns, _ = imagined_returns(agent.wm, agent.value, feat, cfg)  # [H, N]
+        grad, = torch.autograd.grad(returns[0].sum(), action)  # each row's return depends on its own action
+    return (action + cfg.plan_lr * grad).clamp(-1, 1).detach()
+
+
+@functools.lru_cache(maxsize=None)
+def cpu_has_bf16_units() -> bool:
+    """AMX or AVX-512 BF16 in /proc/cpuinfo's flags; elsewhere torch emulates bf16, many times slower."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(name: str, device: torch.device) -> tuple[str, str]:
+    """--precision auto|bf16|fp32 on `device` -> ("bf16" or "fp32", why)."""
+    if name != "auto":
+        return name, "asked for"
+    if device.type == "cuda":
+        ok = torch.cuda.is_bf16_supported()
+        return ("bf16", "the GPU supports bf16") if ok else ("fp32", "the GPU has no bf16")
+    if cpu_has_bf16_units():
+        return "bf16", "the CPU has AMX / AVX-512 BF16"
+    return "fp32", "the CPU has no bf16 units"
+
+
+def autocast(cfg: Config, device_type: str):
+    """bf16 mixed precision: convolutions, linear layers and matmuls run in bf16 (autocast's list);
+    weights, optimizer state, gradients and every reduction (logits, log-likelihoods, KL, returns,
+    norms) stay float32, by the explicit full() casts at the heads."""
+    precision = cfg.precision if cfg.precision != "auto" else resolve_precision("auto", torch.device(device_type))[0]
+    return torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 def make_optimizers(agent: Agent, cfg: Config) -> dict:
@@ -507,8 +621,9 @@ def _step(opt, params, grads, clip):
 
 def update_world_model(agent: Agent, opts: dict, batch: dict, cfg: Config):
     """One Adam step on Eq. 9; returns (metrics as 0-d tensors, posterior states)."""
-    loss, metrics, post = world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"],
-                                           batch["bins"], cfg)
+    with autocast(cfg, batch["obs"].device.type):
+        loss, metrics, post = world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"],
+                                               batch["bins"], cfg)
     params = list(agent.wm.parameters())
     metrics["grad_norm_model"] = _step(opts["model"], params, torch.autograd.grad(loss, params), cfg.grad_clip)
     return {k: v.detach() for k, v in metrics.items()}, post
@@ -519,7 +634,8 @@ def update_behaviour(agent: Agent, opts: dict, post: dict, cfg: Config) -> dict:
 
     autograd.grad with only the actor's (then the value's) parameters as inputs computes no
     weight gradients for the world model or the value, so the actor loss leaves them untouched."""
-    actor_loss, value_loss = behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
+    with autocast(cfg, post["deter"].device.type):
+        actor_loss, value_loss = behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
     actor_params, value_params = list(agent.actor.parameters()), list(agent.value.parameters())
     actor_grads = torch.autograd.grad(actor_loss, actor_params, retain_graph=True)
     value_grads = torch.autograd.grad(value_loss, value_params)
@@ -933,6 +1049,8 @@ def train(cfg: Config, quiet: bool = False) -> dict:
 
     validate(cfg)
     device = resolve_device(cfg.device)
+    precision, why_precision = resolve_precision(cfg.precision, device)
+    cfg = dataclasses.replace(cfg, precision=precision)  # config.json records what ran
     ckpt = load_checkpoint(Path(cfg.resume)) if cfg.resume else None
     logdir = Path(cfg.resume or cfg.logdir or default_logdir(cfg))
     if ckpt is None and (logdir / "checkpoints" / "latest.pt").exists():
@@ -997,6 +1115,7 @@ def train(cfg: Config, quiet: bool = False) -> dict:
            + (todo + todo // cfg.eval_every * cfg.eval_episodes * cfg.time_limit) / cfg.action_repeat * step_s)
     say = (lambda *a: None) if quiet else print
     say(f"c2rl: task {cfg.task} | method {cfg.method} | device {device} | preset {cfg.preset} | "
+        f"precision {precision} ({why_precision}) | "
         f"{'resuming at ' + str(counters['env_steps']) + ' of ' if ckpt else ''}{cfg.steps} env steps | "
         f"update {wm_s + beh_s:.2f} s | frame {1000 * step_s:.1f} ms | ETA {eta / 3600:.1f} h | logdir {logdir}")
 
@@ -1104,7 +1223,10 @@ def parse_config(argv=None) -> Config:
                                  f"{', '.join('--' + k for k in RESUMABLE_CHANGES[1:])} may change")
             cfg = Config(**{**saved, **given, "logdir": given["resume"]})
         else:
-            cfg = Config(**{**presets(given.get("preset", "paper"), given.get("task", Config.task)), **given})
+            preset = given.get("preset", Config.preset)
+            if preset == "auto":
+                preset = auto_preset(given.get("device", Config.device))[0]
+            cfg = Config(**{**presets(preset, given.get("task", Config.task)), **given, "preset": preset})
         validate(cfg)
     except ValueError as e:
         parser.error(str(e))

@@ -221,7 +221,7 @@ def test_eq9_sscl_of_one_sequence_ignores_every_other_sequence(logits, seed):
 
 def test_eq9_sscl_logits_pair_latents_and_embeddings_inside_each_sequence():
     torch.manual_seed(0)
-    f = c2rl.Compatibility(5, 7, 3).double()
+    f = c2rl.Compatibility(5, 7, 3, 6).double()
     feat, embed = torch.randn(4, 2, 5, dtype=torch.float64), torch.randn(4, 2, 7, dtype=torch.float64)  # [T, B, .]
     logits = c2rl.sequence_logits(f, feat, embed)
     assert logits.shape == (2, 4, 4)
@@ -307,7 +307,7 @@ def test_eq9_dscl_stays_finite_for_extreme_logits_since_the_anchor_is_its_own_po
 # --- the model's structure ----------------------------------------------------------------------
 
 def small_agent(seed=0, method="c2rl", **kw):
-    cfg = c2rl.Config(**{**c2rl.presets("tiny", "reacher_easy"), "method": method, **kw})
+    cfg = c2rl.Config(**{**c2rl.presets("tiny", "reacher_easy"), "method": method, "precision": "fp32", **kw})
     torch.manual_seed(seed)
     return c2rl.Agent(cfg, action_dim=2), cfg
 
@@ -524,10 +524,19 @@ def test_kept_heap_holds_a_freed_64mb_activation_for_the_next_update():
 def test_presets_override_and_explicit_flags_win():
     cfg = c2rl.parse_config(["--preset", "tiny", "--batch-size", "5"])
     assert cfg.batch_size == 5 and cfg.seq_len == c2rl.presets("tiny", "reacher_easy")["seq_len"]
-    assert c2rl.parse_config([]).batch_size == 50
-    assert c2rl.parse_config(["--task", "ball_in_cup_catch"]).return_window == 60  # Sec. 4.1
-    assert c2rl.parse_config(["--task", "walker_walk"]).return_window == 10
+    assert c2rl.parse_config(["--preset", "paper"]).batch_size == 50
+    assert c2rl.parse_config(["--preset", "paper", "--task", "ball_in_cup_catch"]).return_window == 60  # Sec. 4.1
+    assert c2rl.parse_config(["--preset", "paper", "--task", "walker_walk"]).return_window == 10
     assert c2rl.parse_config(["--preset", "cpu", "--task", "cartpole_swingup"]).action_repeat == 8
+
+
+@pytest.mark.parametrize("cuda", [False, True])
+def test_preset_auto_is_paper_on_a_cuda_device_and_cpu_elsewhere(cuda, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+    cfg = c2rl.parse_config([])
+    assert cfg.preset == ("paper" if cuda else "cpu")
+    assert cfg.batch_size == (50 if cuda else c2rl.presets("cpu", "reacher_easy")["batch_size"])
+    assert c2rl.parse_config(["--device", "cpu"]).preset == "cpu"  # the device asked for decides
 
 
 def test_every_field_is_documented_in_help(capsys):
