@@ -308,7 +308,7 @@ class Encoder(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """obs: uint8 [..., H, W, 3] -> [..., E]. HWC frames viewed as NCHW are channels_last."""
         lead = obs.shape[:-3]
-        x = obs.reshape(-1, *obs.shape[-3:]).permute(0, 3, 1, 2).float() / 255 - 0.5  # [n, 3, H, W]
+        x = obs.reshape(-1, *obs.shape[-3:]).permute(0, 3, 1, 2).to(self.convs[0].weight.dtype) / 255 - 0.5  # [n, 3, H, W]
         for conv in self.convs:
             x = F.relu(conv(x))
         return x.flatten(1).reshape(*lead, self.out_size)
@@ -328,7 +328,9 @@ class RSSM(nn.Module):
         self.post_out = nn.Linear(hidden, 2 * stoch)
 
     def initial(self, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
-        return torch.zeros(batch, self.deter, device=device), torch.zeros(batch, self.stoch, device=device)
+        dtype = self.img_in.weight.dtype  # the weights' (master) dtype, not a bf16 activation's
+        return (torch.zeros(batch, self.deter, device=device, dtype=dtype),
+                torch.zeros(batch, self.stoch, device=device, dtype=dtype))
 
     @staticmethod
     def _gaussian(stats: torch.Tensor):
@@ -559,7 +561,7 @@ class Agent(nn.Module):
 
     def initial_state(self, device):
         deter, stoch = self.wm.rssm.initial(1, device)
-        return deter, stoch, torch.zeros(1, self.action_dim, device=device)
+        return deter, stoch, torch.zeros(1, self.action_dim, device=device, dtype=deter.dtype)
 
 
 def plan_action(agent: Agent, deter, stoch, action, cfg: Config) -> torch.Tensor:

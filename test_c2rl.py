@@ -2,6 +2,7 @@
 the paper requires of the model, and small real runs of the loop.
 
 Tests are named after the equation they check (test_eq10_..., test_eq12_...)."""
+import dataclasses
 import json
 import math
 import os
@@ -423,22 +424,444 @@ def test_eq13_actor_gradient_flows_through_the_learned_dynamics():
     assert all(g is None for g in grads)
 
 
-def test_eq13_the_actor_step_uses_the_actor_loss_alone():
-    agent, cfg = small_agent()
-    batch = small_batch(cfg)
-    _, _, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
-    post = {k: v.detach() for k, v in post.items()}
-    twin = c2rl.copy.deepcopy(agent)
-    torch.manual_seed(5)
-    c2rl.update_behaviour(agent, c2rl.make_optimizers(agent, cfg), post, cfg)
-    torch.manual_seed(5)
-    actor_loss, _ = c2rl.behaviour_loss(twin.wm, twin.actor, twin.value, post, cfg)
-    twin.actor.zero_grad()
-    actor_loss.backward()
-    torch.nn.utils.clip_grad_norm_(twin.actor.parameters(), cfg.grad_clip)
-    torch.optim.Adam(twin.actor.parameters(), cfg.actor_lr).step()
-    for a, b in zip(agent.actor.parameters(), twin.actor.parameters()):
+# --- float64 oracles of the networks, written out by hand ---------------------------------------
+
+def o_elu(x):
+    return torch.where(x > 0, x, torch.exp(x) - 1)
+
+
+def o_softplus(x):
+    return torch.log(1 + torch.exp(x))
+
+
+def o_linear(layer, x):
+    y = x @ layer.weight.T
+    return y + layer.bias if layer.bias is not None else y
+
+
+def o_mlp(seq, x):
+    for m in seq:
+        x = o_linear(m, x) if isinstance(m, torch.nn.Linear) else o_elu(x)
+    return x
+
+
+def o_gru(cell, x, h):
+    """PyTorch's (and Keras' reset_after) GRU: r, z gates; n = tanh(W_n x + r ⊙ (U_n h + b))."""
+    wr, wz, wn = cell.weight_ih.chunk(3, 0)
+    ur, uz, un = cell.weight_hh.chunk(3, 0)
+    br, bz, bn = cell.bias_ih.chunk(3)
+    cr, cz, cn = cell.bias_hh.chunk(3)
+    r = torch.sigmoid(x @ wr.T + br + h @ ur.T + cr)
+    z = torch.sigmoid(x @ wz.T + bz + h @ uz.T + cz)
+    n = torch.tanh(x @ wn.T + bn + r * (h @ un.T + cn))
+    return (1 - z) * n + z * h
+
+
+def o_prior(rssm, h):
+    stats = o_mlp(rssm.prior_net, h)
+    return stats[:, :rssm.stoch], o_softplus(stats[:, rssm.stoch:]) + 0.1
+
+
+def o_img_step(rssm, h, s, a, eps):
+    """Eq. 1 imagined: h' = GRU(elu(W [s, a]), h), s' = μ(h') + σ(h') ε."""
+    h = o_gru(rssm.gru, o_elu(o_linear(rssm.img_in, torch.cat([s, a], -1))), h)
+    mean, std = o_prior(rssm, h)
+    return h, mean + std * eps
+
+
+def o_posterior(rssm, h, e):
+    stats = o_linear(rssm.post_out, o_elu(o_linear(rssm.post_deter, h) + e @ rssm.post_embed.weight.T))
+    return stats[:, :rssm.stoch], o_softplus(stats[:, rssm.stoch:]) + 0.1
+
+
+def o_actor(actor, z):
+    """Eq. 11 with Dreamer's scaling: μ = 5 tanh(μ'/5), σ = softplus(σ' + softplus⁻¹(5)) + 1e-4."""
+    out = o_mlp(actor.net, z)
+    A = out.shape[-1] // 2
+    return 5 * torch.tanh(out[:, :A] / 5), o_softplus(out[:, A:] + math.log(math.exp(5) - 1)) + 1e-4
+
+
+def o_lambda_returns(r, v, gamma, lam):
+    """Eq. 12 as the weighted sum of n-step returns; r [H, N] (r[τ] of τ -> τ+1), v [H+1, N]."""
+    H = r.shape[0]
+
+    def G(t, n):
+        return sum(gamma ** k * r[t + k] for k in range(n)) + gamma ** n * v[t + n]
+    return torch.stack([(1 - lam) * sum(lam ** (n - 1) * G(t, n) for n in range(1, H - t))
+                        + lam ** (H - t - 1) * G(t, H - t) for t in range(H)])
+
+
+class RecordNoise:
+    """Records every torch.randn_like draw in order, so that an oracle can replay them."""
+
+    def __init__(self, monkeypatch):
+        self.draws, real = [], torch.randn_like
+
+        def randn_like(x, *a, **k):
+            out = real(x, *a, **k)
+            self.draws.append(out.clone())
+            return out
+        monkeypatch.setattr(torch, "randn_like", randn_like)
+
+
+def o_behaviour(agent, h, s, draws, cfg, detach_actor_input=True):
+    """Eq. 11-14 literally: H imagined steps from (h, s), one actor action and one prior sample
+    per step (in the order they are drawn), rewards of τ -> τ+1, γ^τ weights, stop-gradient targets."""
+    z, draws = [torch.cat([s, h], -1)], list(draws)
+    for t in range(cfg.horizon):
+        eps_a, eps_s = draws[2 * t], draws[2 * t + 1]
+        assert eps_a.shape == (h.shape[0], agent.action_dim) and eps_s.shape == s.shape
+        mean, std = o_actor(agent.actor, z[-1].detach() if detach_actor_input else z[-1])
+        h, s = o_img_step(agent.wm.rssm, h, s, torch.tanh(mean + std * eps_a), eps_s)
+        z.append(torch.cat([s, h], -1))
+    r = torch.stack([o_mlp(agent.wm.reward, z[t + 1])[:, 0] for t in range(cfg.horizon)])  # [H, N]
+    v = torch.stack([o_mlp(agent.value, z[t])[:, 0] for t in range(cfg.horizon + 1)])  # [H+1, N]
+    R = o_lambda_returns(r, v, cfg.discount, cfg.lam)
+    w = torch.tensor([cfg.discount ** t for t in range(cfg.horizon)], dtype=R.dtype)[:, None]
+    return -(w * R).mean(), (w * 0.5 * (v[:-1] - R.detach()) ** 2).mean(), torch.stack(z)
+
+
+def double_agent(seed=0, **kw):
+    agent, cfg = small_agent(seed, **kw)
+    return agent.double(), cfg
+
+
+def start_states(cfg, T=2, B=3, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return {"deter": torch.randn(T, B, cfg.deter_size, generator=g, dtype=torch.float64),
+            "stoch": torch.randn(T, B, cfg.stoch_size, generator=g, dtype=torch.float64)}
+
+
+def test_eq1_rssm_prior_posterior_and_img_step_match_the_hand_written_oracle(monkeypatch):
+    agent, cfg = double_agent()
+    rssm, N = agent.wm.rssm, 5
+    g = torch.Generator().manual_seed(2)
+    h, s = torch.randn(N, cfg.deter_size, generator=g, dtype=torch.float64), torch.randn(N, cfg.stoch_size, generator=g, dtype=torch.float64)
+    a, e = torch.rand(N, 2, generator=g, dtype=torch.float64) * 2 - 1, torch.randn(N, agent.wm.encoder.out_size, generator=g, dtype=torch.float64)
+    for got, want in zip(rssm.prior(h), o_prior(rssm, h)):
+        torch.testing.assert_close(got, want)
+    for got, want in zip(rssm.obs_step(h, rssm.post_embed(e)), o_posterior(rssm, h, e)):
+        torch.testing.assert_close(got, want)
+    noise = RecordNoise(monkeypatch)
+    h1, s1 = rssm.img_step(h, s, a)
+    (eps,) = noise.draws
+    oh, os_ = o_img_step(rssm, h, s, a, eps)
+    torch.testing.assert_close(h1, oh)
+    torch.testing.assert_close(s1, os_)
+    assert not torch.allclose(h1, h)  # the deterministic state moves
+
+
+def test_eq1_observe_chains_deter_step_and_the_posterior_from_a_zero_state(monkeypatch):
+    agent, cfg = double_agent()
+    rssm, T, B = agent.wm.rssm, 4, 2
+    g = torch.Generator().manual_seed(3)
+    embed = torch.randn(T, B, agent.wm.encoder.out_size, generator=g, dtype=torch.float64)
+    action = torch.rand(T, B, 2, generator=g, dtype=torch.float64) * 2 - 1
+    noise = RecordNoise(monkeypatch)
+    post = rssm.observe(embed, action)
+    h, s = torch.zeros(B, cfg.deter_size, dtype=torch.float64), torch.zeros(B, cfg.stoch_size, dtype=torch.float64)
+    for t in range(T):
+        h = o_gru(rssm.gru, o_elu(o_linear(rssm.img_in, torch.cat([s, action[t]], -1))), h)
+        mean, std = o_posterior(rssm, h, embed[t])
+        s = mean + std * noise.draws[t]
+        torch.testing.assert_close(post["deter"][t], h)
+        torch.testing.assert_close(post["stoch"][t], s)
+        for got, want in zip((post["prior_mean"][t], post["prior_std"][t]), o_prior(rssm, h)):
+            torch.testing.assert_close(got, want)
+
+
+@given(st.integers(1, 6), st.integers(0, 2**31 - 1))
+def test_eq9_kl_normal_is_kl_of_q_from_p_summed_over_dimensions(D, seed):
+    g = torch.Generator().manual_seed(seed)
+    mq, mp = torch.randn(3, D, generator=g, dtype=torch.float64), torch.randn(3, D, generator=g, dtype=torch.float64)
+    sq, sp = torch.rand(3, D, generator=g, dtype=torch.float64) + 0.1, torch.rand(3, D, generator=g, dtype=torch.float64) + 0.1
+    want = torch.distributions.kl_divergence(torch.distributions.Normal(mq, sq), torch.distributions.Normal(mp, sp)).sum(-1)
+    torch.testing.assert_close(c2rl.kl_normal(mq, sq, mp, sp), want)
+    # closed form, KL(q || p) = log σp/σq + (σq² + (μq - μp)²) / 2σp² - 1/2
+    closed = (torch.log(sp / sq) + (sq ** 2 + (mq - mp) ** 2) / (2 * sp ** 2) - 0.5).sum(-1)
+    torch.testing.assert_close(c2rl.kl_normal(mq, sq, mp, sp), closed)
+
+
+def test_eq9_kl_normal_is_not_symmetric_so_the_order_is_pinned():
+    mq, sq, mp, sp = tensor([[0.0]]), tensor([[0.2]]), tensor([[1.0]]), tensor([[2.0]])
+    qp = c2rl.kl_normal(mq, sq, mp, sp).item()
+    assert qp == pytest.approx(math.log(2.0 / 0.2) + (0.04 + 1) / 8 - 0.5)
+    assert qp != pytest.approx(c2rl.kl_normal(mp, sp, mq, sq).item())
+
+
+def test_eq11_actor_matches_the_oracle_its_mean_is_bounded_and_its_initial_std_is_5():
+    agent, cfg = double_agent()
+    z = 30 * torch.randn(50, cfg.stoch_size + cfg.deter_size, dtype=torch.float64)
+    mean, std = agent.actor(z)
+    for got, want in zip((mean, std), o_actor(agent.actor, z)):
+        torch.testing.assert_close(got, want)
+    assert mean.abs().max() <= 5 and mean.abs().max() > 1  # 5·tanh(μ/5): bounded, not squashed to 1
+    last = agent.actor.net[-1]
+    torch.nn.init.zeros_(last.weight), torch.nn.init.zeros_(last.bias)
+    mean, std = agent.actor(z)
+    assert torch.all(mean == 0)
+    torch.testing.assert_close(std, torch.full_like(std, 5 + 1e-4))
+
+
+def test_eq11_evaluation_acts_with_tanh_of_the_mean_and_collection_samples(monkeypatch):
+    agent, cfg = double_agent(plan_lr=0.0)
+    obs = torch.randint(0, 256, (64, 64, 3), dtype=torch.uint8)
+    state = tuple(x.double() for x in agent.initial_state("cpu"))
+    noise = RecordNoise(monkeypatch)
+    action, _ = agent.policy(obs, state, explore=False, noise=0.0)
+    h = o_gru(agent.wm.rssm.gru, o_elu(o_linear(agent.wm.rssm.img_in, torch.cat([state[1], state[2]], -1))), state[0])
+    mean, std = o_posterior(agent.wm.rssm, h, agent.wm.encoder(obs[None]))
+    s = mean + std * noise.draws[0]
+    torch.testing.assert_close(action, torch.tanh(o_actor(agent.actor, torch.cat([s, h], -1))[0])[0])
+    assert len(noise.draws) == 1  # the posterior sample only: the evaluation action draws nothing
+    sampled, _ = agent.policy(obs, state, explore=True, noise=0.0)
+    assert not torch.allclose(sampled, action)
+
+
+def test_evaluation_episodes_use_the_evaluation_action(tmp_path, monkeypatch):
+    real_run, real_episode, runs, episodes = c2rl.Run, c2rl.run_episode, [], []
+    monkeypatch.setattr(c2rl, "Run", lambda *a, **k: runs.append(real_run(*a, **k)) or runs[-1])
+    monkeypatch.setattr(c2rl, "run_episode", lambda env, agent, device, explore, noise, rng=None:
+                        episodes.append((env, explore, noise, rng)) or real_episode(env, agent, device, explore, noise, rng))
+    c2rl.train(tiny_cfg(tmp_path, steps=300, eval_every=200), quiet=True)
+    evals = [e for e in episodes if e[0] is runs[0].eval_env]
+    trains = [e for e in episodes if e[0] is runs[0].env]
+    assert evals and all(explore is False and noise == 0 and rng is None for _, explore, noise, rng in evals)
+    assert trains and all(explore is True for _, explore, _, _ in trains)
+
+
+def test_eq13_behaviour_loss_matches_the_float64_oracle_with_stop_gradient_actor_inputs(monkeypatch):
+    agent, cfg = double_agent()
+    post = start_states(cfg)
+    noise = RecordNoise(monkeypatch)
+    actor_loss, value_loss = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
+    h, s = post["deter"].reshape(-1, cfg.deter_size), post["stoch"].reshape(-1, cfg.stoch_size)
+    assert len(noise.draws) == 2 * cfg.horizon  # one actor action and one prior sample per step
+    o_actor_loss, o_value_loss, _ = o_behaviour(agent, h, s, noise.draws, cfg)
+    torch.testing.assert_close(actor_loss, o_actor_loss)
+    torch.testing.assert_close(value_loss, o_value_loss)
+    params = list(agent.actor.parameters())
+    got = torch.autograd.grad(actor_loss, params)
+    want = torch.autograd.grad(o_actor_loss, params)
+    for a, b in zip(got, want):
         torch.testing.assert_close(a, b)
+    # the case discriminates: with the actor's inputs left differentiable the gradient differs
+    through_inputs = torch.autograd.grad(o_behaviour(agent, h, s, noise.draws, cfg, detach_actor_input=False)[0], params)
+    assert any(not torch.allclose(a, b) for a, b in zip(got, through_inputs))
+
+
+def test_eq13_imagine_advances_h_by_deter_step_with_one_actor_action_per_step(monkeypatch):
+    agent, cfg = double_agent()
+    post = start_states(cfg)
+    h, s = post["deter"].reshape(-1, cfg.deter_size), post["stoch"].reshape(-1, cfg.stoch_size)
+    noise = RecordNoise(monkeypatch)
+    feat = c2rl.imagine(agent.wm, agent.actor, h, s, cfg.horizon)
+    assert feat.shape == (cfg.horizon + 1, 6, cfg.stoch_size + cfg.deter_size)
+    *_, z = o_behaviour(agent, h, s, noise.draws, cfg)
+    torch.testing.assert_close(feat, z)
+    assert all(not torch.allclose(feat[t, :, cfg.stoch_size:], feat[t + 1, :, cfg.stoch_size:]) for t in range(cfg.horizon))
+
+
+def test_eq13_the_actor_step_is_one_clipped_adam_step_on_the_oracle_gradient(monkeypatch):
+    agent, cfg = double_agent()
+    post = start_states(cfg)
+    twin = c2rl.copy.deepcopy(agent)
+    noise = RecordNoise(monkeypatch)
+    c2rl.update_behaviour(agent, c2rl.make_optimizers(agent, cfg), post, cfg)
+    h, s = post["deter"].reshape(-1, cfg.deter_size), post["stoch"].reshape(-1, cfg.stoch_size)
+    o_loss, _, _ = o_behaviour(twin, h, s, noise.draws, cfg)
+    params = list(twin.actor.parameters())
+    grads = torch.autograd.grad(o_loss, params)
+    norm = torch.sqrt(sum((g ** 2).sum() for g in grads))
+    scale = min(1.0, cfg.grad_clip / (norm.item() + 1e-6))
+    lr, eps = cfg.actor_lr, 1e-8
+    for p, g, new in zip(params, grads, agent.actor.parameters()):
+        g = g * scale
+        m, v = 0.1 * g, 0.001 * g ** 2  # Adam's first step, bias-corrected: m̂ = g, v̂ = g²
+        step = (m / 0.1) / (torch.sqrt(v / 0.001) + eps)
+        torch.testing.assert_close(new, p - lr * step)
+
+
+def test_initialisation_is_keras_glorot_uniform_zero_biases_and_an_orthogonal_recurrent_kernel():
+    cfg = c2rl.Config(**c2rl.presets("paper", "reacher_easy"))
+    torch.manual_seed(0)
+    agent = c2rl.Agent(cfg, 6)
+    layers = [m for m in agent.modules() if isinstance(m, (torch.nn.Linear, torch.nn.Conv2d))]
+    assert len(layers) > 20
+    for m in layers:
+        w = m.weight.detach()
+        area = w[0, 0].numel() if w.dim() == 4 else 1
+        limit = math.sqrt(6 / (w.shape[1] * area + w.shape[0] * area))  # Glorot: U(-limit, limit)
+        assert w.abs().max() <= limit
+        if w.numel() >= 20_000:  # enough draws for the statistics of U(-limit, limit)
+            assert w.std().item() == pytest.approx(limit / math.sqrt(3), rel=0.03)
+            assert abs(w.mean().item()) < 0.02 * limit
+        assert m.bias is None or torch.all(m.bias == 0)
+    gru = agent.wm.rssm.gru
+    hh = gru.weight_hh.detach().double()  # [3·deter, deter]
+    torch.testing.assert_close(hh.T @ hh, torch.eye(cfg.deter_size, dtype=torch.float64), atol=1e-5, rtol=0)
+    limit = math.sqrt(6 / (gru.weight_ih.shape[0] + gru.weight_ih.shape[1]))
+    assert gru.weight_ih.abs().max() <= limit and gru.weight_ih.std().item() == pytest.approx(limit / math.sqrt(3), rel=0.03)
+    assert torch.all(gru.bias_ih == 0) and torch.all(gru.bias_hh == 0)
+
+
+def test_eq9_compatibility_networks_have_cvrls_layers_and_end_in_elu():
+    cfg = c2rl.Config(**c2rl.presets("paper", "reacher_easy"))
+    f = c2rl.WorldModel(cfg, 2).f2
+    F_, E = cfg.stoch_size + cfg.deter_size, 1024
+    widths = lambda seq: [(m.in_features, m.out_features) for m in seq if isinstance(m, torch.nn.Linear)]
+    assert widths(f.g) == [(F_, 200), (200, 200)] and widths(f.k) == [(E, 400), (400, 200)]
+    assert isinstance(f.g[-1], torch.nn.ELU) and isinstance(f.k[-1], torch.nn.ELU)
+    g, k = f.branches(100 * torch.randn(7, F_), 100 * torch.randn(7, E))
+    assert g.min() >= -1 and k.min() >= -1  # ELU outputs
+    small = c2rl.WorldModel(c2rl.Config(compat_size=30, compat_obs_size=50), 2).f1
+    assert widths(small.g)[-1] == (30, 30) and widths(small.k) == [(1024, 50), (50, 30)]
+
+
+def imagined_first_return(agent, h, s, a0, cfg, seed, later=None):
+    """Each row's λ-return of taking a0 first; `later`: the actor's later actions to replay (the
+    same noise is still drawn), else they are recorded into a new list."""
+    torch.manual_seed(seed)
+    real, record = agent.actor.sample, later is None
+    later = [] if record else list(later)
+    agent.actor.sample = lambda z: (later.append(real(z)) or later[-1]) if record else (real(z), later.pop(0))[1]
+    try:
+        feat = c2rl.imagine(agent.wm, agent.actor, h, s, cfg.horizon, first_action=a0)
+        return c2rl.imagined_returns(agent.wm, agent.value, feat, cfg)[0][0], later  # [N]
+    finally:
+        del agent.actor.sample
+
+
+def test_plan_lr_zero_acts_with_the_actor_alone():
+    agent, cfg = small_agent(plan_lr=0.0)
+    obs = torch.randint(0, 256, (64, 64, 3), dtype=torch.uint8)
+    state = agent.initial_state("cpu")
+    torch.manual_seed(4)
+    action, (h, s, _) = agent.policy(obs, state, explore=False, noise=0.0)
+    torch.testing.assert_close(action, agent.actor.mode(torch.cat([s, h], -1))[0])
+
+
+def test_sec3_plan_step_moves_the_action_along_the_gradient_of_the_imagined_return():
+    agent, cfg = double_agent(plan_lr=1e-3)
+    g = torch.Generator().manual_seed(0)
+    h, s = torch.randn(3, cfg.deter_size, generator=g, dtype=torch.float64), torch.randn(3, cfg.stoch_size, generator=g, dtype=torch.float64)
+    a0 = torch.rand(3, 2, generator=g, dtype=torch.float64) - 0.5
+    torch.manual_seed(7)
+    refined = c2rl.plan_action(agent, h, s, a0, cfg)
+    # central differences of each row's return with the same imagined noise and, as the actor's
+    # inputs are stop-gradient (CVRL), the actor's later actions held fixed
+    _, later = imagined_first_return(agent, h, s, a0, cfg, 7)
+    eps, fd = 1e-6, torch.zeros_like(a0)
+    for i in range(2):
+        d = torch.zeros_like(a0)
+        d[:, i] = eps
+        fd[:, i] = (imagined_first_return(agent, h, s, a0 + d, cfg, 7, later)[0]
+                    - imagined_first_return(agent, h, s, a0 - d, cfg, 7, later)[0]) / (2 * eps)
+    assert fd.abs().min() > 1e-4  # a case where the step is visible
+    torch.testing.assert_close((refined - a0) / cfg.plan_lr, fd, rtol=1e-5, atol=1e-6)
+    big = c2rl.plan_action(agent, h, s, a0, dataclasses.replace(cfg, plan_lr=1e6))
+    assert big.abs().max() == 1  # clamped to the action box
+
+
+def test_sec3_acting_refines_the_actor_action_and_then_adds_the_exploration_noise(monkeypatch):
+    agent, cfg = small_agent(plan_lr=0.01)
+    obs = torch.randint(0, 256, (64, 64, 3), dtype=torch.uint8)
+    seen = []
+    real = c2rl.plan_action
+    monkeypatch.setattr(c2rl, "plan_action", lambda *a: seen.append(a[3]) or real(*a))
+    torch.manual_seed(1)
+    evaluation, (h, s, _) = agent.policy(obs, agent.initial_state("cpu"), explore=False, noise=0.0)
+    torch.testing.assert_close(seen[0], agent.actor.mode(torch.cat([s, h], -1)))  # the plan starts at the mode
+    assert not torch.allclose(evaluation, seen[0][0])
+
+
+# --- mixed precision ----------------------------------------------------------------------------
+
+def bf16_pair():
+    """One cpu-preset-width agent (small batch) and its fixed batch, for fp32 vs bf16."""
+    cfg = c2rl.Config(**{**c2rl.presets("cpu", "reacher_easy"), "batch_size": 4, "seq_len": 16, "precision": "fp32"})
+    torch.manual_seed(0)
+    agent = c2rl.Agent(cfg, 2)
+    torch.manual_seed(1)
+    return agent, cfg, c2rl.synthetic_batch(cfg, 2, torch.device("cpu"))
+
+
+def wm_losses_and_grad(agent, cfg, batch):
+    torch.manual_seed(2)
+    with c2rl.autocast(cfg, "cpu"):
+        loss, metrics, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
+    grads = torch.autograd.grad(loss, list(agent.wm.parameters()))
+    torch.manual_seed(3)
+    with c2rl.autocast(cfg, "cpu"):
+        actor_loss, value_loss = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
+    metrics.update(loss_actor=actor_loss, loss_value=value_loss)
+    torch.manual_seed(3)
+    h, s = post["deter"].detach().flatten(0, 1), post["stoch"].detach().flatten(0, 1)
+    returns, _ = c2rl.imagined_returns(agent.wm, agent.value, c2rl.imagine(agent.wm, agent.actor, h, s, cfg.horizon), cfg)
+    metrics["mean_abs_return"] = returns.abs().mean()
+    return {k: v.item() for k, v in metrics.items()}, torch.cat([g.flatten() for g in grads])
+
+
+def test_bf16_losses_are_within_one_percent_of_fp32_and_the_world_model_gradient_agrees():
+    agent, cfg, batch = bf16_pair()
+    full, g32 = wm_losses_and_grad(agent, cfg, batch)
+    half, g16 = wm_losses_and_grad(agent, dataclasses.replace(cfg, precision="bf16"), batch)
+    for k in full:
+        if k != "loss_actor":
+            assert half[k] == pytest.approx(full[k], rel=0.01), k
+    # the actor's loss is a mean of returns of both signs, near 0 at initialisation: within 1% of their scale
+    assert abs(half["loss_actor"] - full["loss_actor"]) < 0.01 * full["mean_abs_return"]
+    assert torch.nn.functional.cosine_similarity(g32, g16, dim=0).item() > 0.99
+    assert not torch.equal(g32, g16)  # bf16 really ran
+
+
+def test_bf16_runs_the_layers_in_bf16_and_the_scores_and_heads_in_float32():
+    agent, cfg, batch = bf16_pair()
+    cfg = dataclasses.replace(cfg, precision="bf16")
+    with c2rl.autocast(cfg, "cpu"):
+        embed = agent.wm.encoder(batch["obs"])
+        post = agent.wm.rssm.observe(embed, batch["action"])
+        feat = c2rl.features(post)
+        logits = c2rl.batch_logits(agent.wm.f2, feat, embed)
+        mean, std = agent.actor(feat)
+    assert embed.dtype == torch.bfloat16  # convolutions in bf16
+    assert logits.dtype == post["post_mean"].dtype == post["deter"].dtype == mean.dtype == torch.float32
+    assert all(p.dtype == torch.float32 for p in agent.parameters())  # fp32 master weights
+
+
+def test_bf16_dscl_and_sscl_stay_finite_for_extreme_logits():
+    agent, cfg, batch = bf16_pair()
+    cfg = dataclasses.replace(cfg, precision="bf16")
+    with torch.no_grad():
+        for f in (agent.wm.f1, agent.wm.f2):
+            f.g[-2].weight.mul_(1e3), f.k[-2].weight.mul_(1e3)  # scores of order 1e6 and more
+    metrics, grad = wm_losses_and_grad(agent, cfg, batch)
+    assert max(abs(metrics["loss_dscl"]), abs(metrics["loss_sscl"])) > 100
+    assert all(math.isfinite(v) for v in metrics.values()) and torch.isfinite(grad).all()
+
+
+@pytest.mark.parametrize("units", [False, True])
+def test_precision_auto_picks_bf16_only_where_the_cpu_has_bf16_units(units, monkeypatch):
+    monkeypatch.setattr(c2rl, "cpu_has_bf16_units", lambda: units)
+    assert c2rl.resolve_precision("auto", torch.device("cpu"))[0] == ("bf16" if units else "fp32")
+    assert c2rl.resolve_precision("fp32", torch.device("cpu"))[0] == "fp32"
+    assert c2rl.resolve_precision("bf16", torch.device("cpu"))[0] == "bf16"
+    cfg = c2rl.Config(precision="auto")
+    with c2rl.autocast(cfg, "cpu"):
+        assert torch.is_autocast_enabled("cpu") == units
+
+
+@pytest.mark.parametrize("supported", [False, True])
+def test_precision_auto_on_cuda_asks_the_gpu(supported, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: supported)
+    assert c2rl.resolve_precision("auto", torch.device("cuda"))[0] == ("bf16" if supported else "fp32")
+
+
+def test_precision_fp32_runs_nothing_in_bf16():
+    agent, cfg, batch = bf16_pair()
+    with c2rl.autocast(cfg, "cpu"):
+        assert not torch.is_autocast_enabled("cpu")
+        assert agent.wm.encoder(batch["obs"]).dtype == torch.float32
 
 
 HOST_READS = ("item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__")
