@@ -128,6 +128,8 @@ class Config:
     eval_episodes: int = arg(1, "episodes per evaluation")
     video_every: int = arg(5, "write an mp4 of the first episode of every k-th evaluation (0: never)")
     resume: str = arg("", "continue the run in this directory from its checkpoints/latest.pt")
+    allow_missing_episodes: bool = arg(False, "--resume: go on when stored episodes are missing or "
+                                              "unreadable, with a smaller replay")
 
 
 def presets(name: str, task: str) -> dict:
@@ -865,7 +867,7 @@ class Logger:
     events (charts/..., losses/...) when tensorboard is installed."""
 
     def __init__(self, logdir: Path, quiet: bool = False, cfg: Config | None = None):
-        self.path, self.quiet, self.tb = logdir / "metrics.jsonl", quiet, None
+        self.path, self.quiet, self.tb, self.pending = logdir / "metrics.jsonl", quiet, None, []
         try:
             from torch.utils.tensorboard import SummaryWriter
             self.tb = SummaryWriter(str(logdir))
@@ -879,14 +881,22 @@ class Logger:
         row = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}
         with open(self.path, "a") as f:
             f.write(json.dumps(row) + "\n")
-        if self.tb is not None:
-            for k, v in row.items():
-                if k != "env_steps" and isinstance(v, (int, float)):
-                    tag = f"losses/{k[5:]}" if k.startswith("loss_") else f"charts/{k}"
-                    self.tb.add_scalar(tag, v, row["env_steps"])
+        self.pending.append(row)
         if echo and not self.quiet:
             echo(" | ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
                             for k, v in row.items()))
+
+    def flush_tensorboard(self):
+        """Hand the rows written since the last checkpoint to TensorBoard: rows that a resume sets
+        aside never reach it, so each step appears once."""
+        if self.tb is not None:
+            for row in self.pending:
+                for k, v in row.items():
+                    if k != "env_steps" and isinstance(v, (int, float)):
+                        tag = f"losses/{k[5:]}" if k.startswith("loss_") else f"charts/{k}"
+                        self.tb.add_scalar(tag, v, row["env_steps"])
+            self.tb.flush()
+        self.pending = []
 
     def close(self):
         if self.tb is not None:
@@ -977,16 +987,21 @@ def load_checkpoint(run_dir: Path) -> dict:
     """checkpoints/latest.pt of a run directory, or ValueError with one line."""
     path = Path(run_dir) / "checkpoints" / "latest.pt"
     if not path.exists():
-        raise ValueError(f"--resume {run_dir}: no checkpoint at {path}")
+        what = "not a run directory" if not (Path(run_dir) / "config.json").exists() else "no checkpoint"
+        raise ValueError(f"--resume {run_dir}: {what} (no {path})")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
         ckpt["config"], ckpt["agent"], ckpt["counters"]
     except Exception as e:
         raise ValueError(f"--resume {run_dir}: checkpoint {path} is unreadable ({type(e).__name__})") from None
+    unknown = sorted(set(ckpt["config"]) - {f.name for f in dataclasses.fields(Config)})
+    if unknown:
+        raise ValueError(f"--resume {run_dir}: the checkpoint was written by another version of c2rl "
+                         f"(unknown settings: {', '.join(unknown)})")
     return ckpt
 
 
-RESUMABLE_CHANGES = ("resume", "steps", "device", "threads", "logdir")  # may differ from the checkpoint
+RESUMABLE_CHANGES = ("resume", "steps", "device", "threads", "allow_missing_episodes")  # may differ from the checkpoint
 
 
 class Run:
@@ -1004,7 +1019,8 @@ class Run:
         self.explore_rng = np.random.default_rng(cfg.seed + 1)
         self.returns = ReturnRange()
         self.should_train, self.should_eval = Every(cfg.train_every), Every(cfg.eval_every)
-        self.counters = {"env_steps": 0, "episodes": 0, "evals": 0, "metrics_bytes": 0, "finished": False}
+        self.counters = {"env_steps": 0, "episodes": 0, "evals": 0, "metrics_bytes": 0, "wall_s": 0.0,
+                         "finished": False}
 
     def _generators(self):
         return {"replay": self.replay.rng, "explore": self.explore_rng, "env_bg": self.env.bg_rng,
@@ -1029,7 +1045,7 @@ class Run:
         self.agent.load_state_dict(ckpt["agent"])
         for k, o in self.opts.items():
             o.load_state_dict(ckpt["optimizers"][k])
-        self.counters = dict(ckpt["counters"])
+        self.counters = {**self.counters, **ckpt["counters"]}
         self.should_train.last, self.should_eval.last = ckpt["schedule"]
         self.returns.low, self.returns.high = ckpt["return_range"]
         rng = ckpt["rng"]
@@ -1043,20 +1059,138 @@ class Run:
             g.bit_generator.state = rng[k]
 
 
+class RunDir:
+    """A run directory: config.json, metrics.jsonl, episodes/, checkpoints/latest.pt, videos/.
+
+    A checkpoint is written only where the run is consistent (the top of the training loop: after
+    an episode and its training phase, or an evaluation), so any stop — SIGKILL, SIGINT, SIGTERM —
+    resumes exactly from the last one; rows and episodes written after it are set aside on resume.
+    Everything a start or a resume needs is checked before anything in the directory changes."""
+
+    def __init__(self, cfg: Config):
+        self.path = Path(cfg.resume or cfg.logdir or default_logdir(cfg))
+        self.ckpt = load_checkpoint(self.path) if cfg.resume else None
+        if self.ckpt is None and self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
+            held = "already holds a run" if (self.path / "checkpoints" / "latest.pt").exists() else "is not empty"
+            raise ValueError(f"--logdir {self.path} {held}; continue a run there with --resume {self.path}, "
+                             f"or choose a new directory")
+        self.episodes, self.metrics = self.path / "episodes", self.path / "metrics.jsonl"
+
+    def prepare(self):
+        """Create the sub-directories and prove each writable (ValueError with one line if not)."""
+        try:
+            for sub in ("episodes", "checkpoints", "videos"):
+                (self.path / sub).mkdir(parents=True, exist_ok=True)
+                probe = self.path / sub / ".write_test"
+                probe.write_bytes(b"")
+                probe.unlink()
+            if self.metrics.exists() and not os.access(self.metrics, os.W_OK):
+                raise PermissionError(13, "metrics.jsonl is read-only")
+        except OSError as e:
+            raise ValueError(f"--logdir {self.path} is not writable ({e.strerror or type(e).__name__}"
+                             f"{': ' + str(e.filename) if e.filename else ''})") from None
+
+    def stored_episodes(self, count: int, allow_missing: bool) -> list[dict]:
+        """The episodes 0..count-1 the checkpoint's replay held, all read before anything is changed."""
+        files = dict(episode_files(self.episodes))
+        missing = [i for i in range(count) if i not in files]
+        if missing and not allow_missing:
+            raise ValueError(f"--resume {self.path}: {len(missing)} of the checkpoint's {count} episodes are "
+                             f"missing from {self.episodes} (first: {missing[0]:06d}); --allow-missing-episodes "
+                             f"continues with a smaller replay")
+        episodes = []
+        for index in range(count):
+            if index in files:
+                try:
+                    with np.load(files[index]) as ep:
+                        episodes.append({k: ep[k] for k in ("obs", "action", "reward")})
+                except Exception as e:
+                    raise ValueError(f"--resume {self.path}: episode {files[index].name} is unreadable "
+                                     f"({type(e).__name__}); remove it and pass --allow-missing-episodes") from None
+        return episodes
+
+    def set_aside_after(self, counters: dict):
+        """Rows and episodes written after the checkpoint go to *.after_checkpoint, out of the run."""
+        size = counters["metrics_bytes"]
+        if self.metrics.exists() and self.metrics.stat().st_size > size:
+            with open(self.metrics, "r+b") as f:
+                f.seek(size)
+                tail = f.read()
+                f.truncate(size)
+            with open(self.path / "metrics.after_checkpoint.jsonl", "ab") as f:
+                f.write(tail)
+        for index, path in episode_files(self.episodes):
+            if index >= counters["episodes"]:
+                (self.episodes / "after_checkpoint").mkdir(exist_ok=True)
+                os.replace(path, self.episodes / "after_checkpoint" / path.name)
+
+    def checkpoint(self, run: Run, log: "Logger | None", wall_s: float):
+        run.counters["metrics_bytes"] = self.metrics.stat().st_size if self.metrics.exists() else 0
+        run.counters["wall_s"] = wall_s
+        atomic_write(self.path / "checkpoints" / "latest.pt", lambda p: torch.save(run.state_dict(), p))
+        if log is not None:
+            log.flush_tensorboard()  # events reach TensorBoard only once a checkpoint covers them
+
+
+class Progress:
+    """tqdm bar over env steps whose ETA comes from measured costs: seconds per update and per
+    acting step (first the startup measurement, then the run's own running averages)."""
+
+    def __init__(self, cfg: Config, done: int, update_s: float, step_s: float, quiet: bool):
+        from tqdm import tqdm
+        self.cfg, self.update_s, self.step_s = cfg, update_s, step_s
+        self.bar = tqdm(total=cfg.steps, initial=done, unit="step", disable=quiet, dynamic_ncols=True,
+                        bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+
+    def eta(self, env_steps: int, evals_done: int) -> float:
+        """Seconds left: updates, collection and evaluation episodes still to come."""
+        c = self.cfg
+        todo = max(0, c.steps - env_steps)
+        phases = todo // c.train_every if env_steps >= c.prefill else max(0, c.steps - c.prefill) // c.train_every
+        evals = max(0, c.steps // c.eval_every + 1 - evals_done)
+        acting = (todo + evals * c.eval_episodes * c.time_limit) / c.action_repeat
+        return phases * c.train_steps * self.update_s + acting * self.step_s
+
+    def measured(self, update_s: float | None = None, step_s: float | None = None):
+        if update_s is not None:
+            self.update_s = 0.8 * self.update_s + 0.2 * update_s
+        if step_s is not None:
+            self.step_s = 0.8 * self.step_s + 0.2 * step_s
+
+    def show(self, n: int, env_steps: int, evals_done: int, ret: float):
+        self.bar.update(n)
+        left = self.eta(env_steps, evals_done)
+        self.bar.set_postfix_str(f"ETA {int(left // 3600)}:{int(left % 3600 // 60):02d}:{int(left % 60):02d}, ret {ret:.1f}")
+
+    def write(self, text: str):
+        self.bar.write(text)
+
+    def close(self):
+        self.bar.close()
+
+
+def measure_costs(run: Run, cfg: Config, device) -> tuple[float, float]:
+    """Seconds per update (one timed on a synthetic batch) and per acting step (policy + frame),
+    measured before any state is restored or saved, so a resumed run continues exactly."""
+    wm_s, beh_s = time_update(run.agent, cfg, device)
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        obs, state = run.env.reset(), run.agent.initial_state(device)
+        t0 = time.perf_counter()
+        for _ in range(5):
+            action, state = run.agent.policy(torch.from_numpy(obs).to(device), state, True, cfg.expl_noise)
+            obs, _, _ = run.env.step(action.cpu().numpy())
+    return wm_s + beh_s, (time.perf_counter() - t0) / 5
+
+
 def train(cfg: Config, quiet: bool = False) -> dict:
     """Train C2RL per cfg (resuming cfg.resume when set); returns a summary (final eval return,
-    env steps, seconds, logdir). Writes <logdir>/{config.json, metrics.jsonl, episodes/, checkpoints/,
-    videos/}; a checkpoint at every evaluation, at the end and on SIGINT/SIGTERM."""
-    from tqdm import tqdm
-
+    env steps, seconds, logdir). The loop is Dreamer's: prefill with random actions, then collect an
+    episode -> train every train_every env steps -> evaluate every eval_every env steps."""
     validate(cfg)
     device = resolve_device(cfg.device)
     precision, why_precision = resolve_precision(cfg.precision, device)
     cfg = dataclasses.replace(cfg, precision=precision)  # config.json records what ran
-    ckpt = load_checkpoint(Path(cfg.resume)) if cfg.resume else None
-    logdir = Path(cfg.resume or cfg.logdir or default_logdir(cfg))
-    if ckpt is None and (logdir / "checkpoints" / "latest.pt").exists():
-        raise ValueError(f"--logdir {logdir} already holds a run; continue it with --resume {logdir}")
+    rundir = RunDir(cfg)  # before anything is written: a bad directory leaves everything as it was
     keep_freed_memory()
     torch.set_num_threads(cfg.threads or cpu_cores())
     seed_everything(cfg.seed, cfg.deterministic)
@@ -1067,114 +1201,98 @@ def train(cfg: Config, quiet: bool = False) -> dict:
                                                      grayscale=cfg.bg_grayscale, quiet=quiet)
                        for split in ("train", "test")}
     run = Run(cfg, device, backgrounds)
-    # ETA from one measured update and the measured frame time, before any state is restored or
-    # saved, so that a resumed run continues exactly like an uninterrupted one
-    run.env.reset()
-    t0 = time.perf_counter()
-    for _ in range(5):
-        run.env.step(np.zeros(run.env.action_dim))
-    step_s = (time.perf_counter() - t0) / 5
-    wm_s, beh_s = time_update(run.agent, cfg, device)
-    try:
-        for sub in ("episodes", "checkpoints", "videos"):
-            (logdir / sub).mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ValueError(f"--logdir {logdir} is not writable ({e.strerror or type(e).__name__})") from None
-    episodes_dir, metrics = logdir / "episodes", logdir / "metrics.jsonl"
-
-    def checkpoint():
-        run.counters["metrics_bytes"] = metrics.stat().st_size if metrics.exists() else 0
-        atomic_write(logdir / "checkpoints" / "latest.pt", lambda p: torch.save(run.state_dict(), p))
-
-    if ckpt is not None:  # continue exactly from the checkpoint; later rows and episodes are set aside
-        run.load_state_dict(ckpt)
+    update_s, step_s = measure_costs(run, cfg, device)
+    rundir.prepare()
+    if rundir.ckpt is not None:
+        run.load_state_dict(rundir.ckpt)
         if run.counters["finished"] and run.counters["env_steps"] >= cfg.steps:
             return {"eval_return": float("nan"), "env_steps": run.counters["env_steps"],
-                    "logdir": str(logdir), "seconds": 0.0, "already_finished": True}
+                    "logdir": str(rundir.path), "seconds": 0.0, "already_finished": True}
+        stored = rundir.stored_episodes(run.counters["episodes"], cfg.allow_missing_episodes)
+        rundir.set_aside_after(run.counters)  # only now, with everything the resume needs in hand
+        for ep in stored:
+            run.replay.add(ep)
         run.counters["finished"] = False
-        if metrics.exists() and metrics.stat().st_size > run.counters["metrics_bytes"]:
-            with open(metrics, "r+b") as f:
-                f.seek(run.counters["metrics_bytes"])
-                tail = f.read()
-                f.truncate(run.counters["metrics_bytes"])
-            with open(logdir / "metrics.after_checkpoint.jsonl", "ab") as f:
-                f.write(tail)
-        for index, path in episode_files(episodes_dir):
-            if index < run.counters["episodes"]:
-                with np.load(path) as ep:
-                    run.replay.add({k: ep[k] for k in ("obs", "action", "reward")})
-            else:
-                (episodes_dir / "after_checkpoint").mkdir(exist_ok=True)
-                os.replace(path, episodes_dir / "after_checkpoint" / path.name)
     else:
-        checkpoint()  # from the first moment on, the directory resumes
-    (logdir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
-    log = Logger(logdir, quiet, cfg)
-    agent, env, counters = run.agent, run.env, run.counters
+        rundir.checkpoint(run, None, 0.0)  # from the first moment on, the directory resumes
+    (rundir.path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
+    log = Logger(rundir.path, quiet, cfg)
+    agent, counters = run.agent, run.counters
 
-    todo = max(0, cfg.steps - counters["env_steps"])
-    eta = (todo // cfg.train_every * cfg.train_steps * (wm_s + beh_s)
-           + (todo + todo // cfg.eval_every * cfg.eval_episodes * cfg.time_limit) / cfg.action_repeat * step_s)
+    progress = Progress(cfg, counters["env_steps"], update_s, step_s, quiet)
     say = (lambda *a: None) if quiet else print
+    eta = progress.eta(counters["env_steps"], counters["evals"])
     say(f"c2rl: task {cfg.task} | method {cfg.method} | device {device} | preset {cfg.preset} | "
         f"precision {precision} ({why_precision}) | "
-        f"{'resuming at ' + str(counters['env_steps']) + ' of ' if ckpt else ''}{cfg.steps} env steps | "
-        f"update {wm_s + beh_s:.2f} s | frame {1000 * step_s:.1f} ms | ETA {eta / 3600:.1f} h | logdir {logdir}")
+        f"{'resuming at ' + str(counters['env_steps']) + ' of ' if rundir.ckpt else ''}{cfg.steps} env steps | "
+        f"update {update_s:.2f} s | acting step {1000 * step_s:.1f} ms | ETA {eta / 3600:.1f} h | logdir {rundir.path}")
+    wall0, start = counters["wall_s"], time.perf_counter()
+    wall = lambda: wall0 + time.perf_counter() - start  # carried over resumes
 
-    def evaluate():
+    def evaluate() -> float:
+        t0 = time.perf_counter()
         episodes = [run_episode(run.eval_env, agent, device, False, 0) for _ in range(cfg.eval_episodes)]
+        progress.measured(step_s=(time.perf_counter() - t0) / sum(len(e["reward"]) - 1 for e in episodes))
         counters["evals"] += 1
         if cfg.video_every and (counters["evals"] - 1) % cfg.video_every == 0:
-            write_video(logdir / "videos" / f"eval_{counters['env_steps']:08d}.mp4", episodes[0]["obs"])
+            write_video(rundir.path / "videos" / f"eval_{counters['env_steps']:08d}.mp4", episodes[0]["obs"])
         value = float(np.mean([ep["reward"].sum() for ep in episodes]))
-        log.write({"env_steps": counters["env_steps"], "eval_return": value,
-                   "wall_s": time.perf_counter() - start}, bar.write)
+        log.write({"env_steps": counters["env_steps"], "eval_return": value, "wall_s": wall()}, progress.write)
         return value
 
+    def collect() -> dict:
+        random_phase = counters["env_steps"] < cfg.prefill
+        t0 = time.perf_counter()
+        ep = run_episode(run.env, agent, device, True, cfg.expl_noise, run.explore_rng if random_phase else None)
+        if not random_phase:
+            progress.measured(step_s=(time.perf_counter() - t0) / (len(ep["reward"]) - 1))
+        save_episode(rundir.episodes, counters["episodes"], ep)
+        run.replay.add(ep)
+        counters["episodes"] += 1
+        counters["env_steps"] += (len(ep["reward"]) - 1) * cfg.action_repeat
+        log.write({"env_steps": counters["env_steps"], "train_return": float(ep["reward"].sum())})
+        return ep
+
+    def train_phase(updates: int):
+        t0 = time.perf_counter()
+        rows = [train_batch(agent, run.opts, run.replay, run.returns, cfg, device) for _ in range(updates)]
+        stacked = torch.stack([torch.stack(list(m.values())) for m in rows]).cpu()  # [U, K]
+        check_finite(stacked, list(rows[0]), counters["env_steps"])
+        progress.measured(update_s=(time.perf_counter() - t0) / updates)
+        row = dict(zip(rows[0], stacked.mean(0).tolist()))  # one host sync per phase
+        log.write({"env_steps": counters["env_steps"], **row, "r_min": run.returns.low,
+                   "r_max": run.returns.high, "fps": (counters["env_steps"] - done0) / (time.perf_counter() - start)})
+
     previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
-    start, start_steps, eval_return = time.perf_counter(), counters["env_steps"], float("nan")
-    bar = tqdm(total=cfg.steps, initial=counters["env_steps"], unit="step", disable=quiet, dynamic_ncols=True)
+    done0, eval_return = counters["env_steps"], float("nan")
     try:
         while counters["env_steps"] < cfg.steps:
             if run.should_eval(counters["env_steps"]):
                 eval_return = evaluate()
-                checkpoint()
-            random_phase = counters["env_steps"] < cfg.prefill
-            ep = run_episode(env, agent, device, True, cfg.expl_noise, run.explore_rng if random_phase else None)
-            save_episode(episodes_dir, counters["episodes"], ep)
-            run.replay.add(ep)
-            counters["episodes"] += 1
-            n = (len(ep["reward"]) - 1) * cfg.action_repeat
-            counters["env_steps"] += n
-            bar.update(n)
-            fps = (counters["env_steps"] - start_steps) / (time.perf_counter() - start)
-            log.write({"env_steps": counters["env_steps"], "train_return": float(ep["reward"].sum())})
-            bar.set_postfix(ret=f"{ep['reward'].sum():.1f}", fps=f"{fps:.0f}")
+                rundir.checkpoint(run, log, wall())
+            before = counters["env_steps"]
+            ep = collect()
             if counters["env_steps"] >= cfg.prefill:
                 phases = run.should_train(counters["env_steps"])  # every train_every env steps
                 if phases:
-                    rows = [train_batch(agent, run.opts, run.replay, run.returns, cfg, device)
-                            for _ in range(phases * cfg.train_steps)]
-                    stacked = torch.stack([torch.stack(list(m.values())) for m in rows]).cpu()  # [U, K]
-                    check_finite(stacked, list(rows[0]), counters["env_steps"])
-                    row = dict(zip(rows[0], stacked.mean(0).tolist()))  # one host sync per phase
-                    log.write({"env_steps": counters["env_steps"], **row, "r_min": run.returns.low,
-                               "r_max": run.returns.high, "fps": fps})
+                    train_phase(phases * cfg.train_steps)
+            rundir.checkpoint(run, log, wall())  # a consistent point: the loop's top
+            progress.show(counters["env_steps"] - before, counters["env_steps"], counters["evals"],
+                          float(ep["reward"].sum()))
         eval_return = evaluate()
         counters["finished"] = True
-        checkpoint()
+        rundir.checkpoint(run, log, wall())
     except Interrupted as e:
-        # the counters describe the last finished episode; a half-done phase is repeated on resume
-        checkpoint()
-        raise Interrupted(f"{e} at env step {counters['env_steps']}: checkpoint saved, continue with "
-                          f"--resume {logdir}") from None
+        # no checkpoint of a half-done phase: the last one is consistent, and a resume repeats the rest
+        raise Interrupted(f"{e} at env step {counters['env_steps']}; continue with --resume {rundir.path} "
+                          f"(from its last checkpoint)") from None
     finally:
-        bar.close()
+        progress.close()
         log.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    return {"eval_return": eval_return, "env_steps": counters["env_steps"], "logdir": str(logdir),
-            "seconds": time.perf_counter() - start}
+    return {"eval_return": eval_return, "env_steps": counters["env_steps"], "logdir": str(rundir.path),
+            "seconds": time.perf_counter() - start, "wall_s": wall()}
 
 
 def write_video(path: Path, frames: np.ndarray, fps: int = 25):
@@ -1218,11 +1336,14 @@ def parse_config(argv=None) -> Config:
     try:
         if given.get("resume"):  # the run's own config, which explicit flags may not contradict
             saved = load_checkpoint(Path(given["resume"]))["config"]
+            if "logdir" in given and Path(given["logdir"]).resolve() != Path(given["resume"]).resolve():
+                raise ValueError(f"--resume {given['resume']} continues the run in its own directory; "
+                                 f"drop --logdir {given['logdir']}")
             clash = [f"--{k.replace('_', '-')} {v} (the run has {saved.get(k)})" for k, v in given.items()
-                     if k not in RESUMABLE_CHANGES and saved.get(k) != v]
+                     if k not in RESUMABLE_CHANGES + ("logdir",) and saved.get(k) != v]
             if clash:
                 raise ValueError(f"--resume {given['resume']}: {', '.join(clash)}; only "
-                                 f"{', '.join('--' + k for k in RESUMABLE_CHANGES[1:])} may change")
+                                 f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE_CHANGES[1:])} may change")
             cfg = Config(**{**saved, **given, "logdir": given["resume"]})
         else:
             preset = given.get("preset", Config.preset)
