@@ -1,6 +1,7 @@
-"""Where the time goes in c2rl: seconds per update (world model / behaviour), collection rate vs the
-bare environment, replay bytes per frame, peak RSS, and the update's FLOPs against the machine's
-measured fp32 matmul rate. Medians over several repetitions after a warm-up.
+"""Where the time goes in c2rl: seconds per update (world model / behaviour) in fp32 and in bf16,
+the acting step, collection rate vs the bare environment, replay bytes per frame, peak RSS, and the
+update's FLOPs against the machine's measured fp32 and bf16 matmul rates. Medians over several
+repetitions after a warm-up.
 
     python bench_c2rl.py            # a table
     python bench_c2rl.py --json     # one JSON object
@@ -29,6 +30,18 @@ def median_time(fn, repeats: int, device) -> float:
     return float(np.median(times))
 
 
+def acting_ms(cfg: c2rl.Config, device, repeats: int, steps: int = 50) -> float:
+    """Median milliseconds of one batch-1 acting step (encoder, posterior, actor, plan step if any)."""
+    agent = c2rl.Agent(cfg, 2).to(device)
+    obs = torch.randint(0, 256, (64, 64, 3), dtype=torch.uint8, device=device)
+
+    def episode():
+        state = agent.initial_state(device)
+        for _ in range(steps):
+            _, state = agent.policy(obs, state, True, 0.3)
+    return 1000 * median_time(episode, repeats, device) / steps
+
+
 def update_flops(cfg: c2rl.Config, device) -> float:
     """FLOPs of one world-model + behaviour update (matmuls and convolutions, forward and backward)."""
     agent = c2rl.Agent(cfg, 2).to(device)
@@ -40,15 +53,15 @@ def update_flops(cfg: c2rl.Config, device) -> float:
     return float(counter.get_total_flops())
 
 
-def matmul_rate(device, n: int = 2048, repeats: int = 5) -> float:
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+def matmul_rate(device, dtype=torch.float32, n: int = 2048, repeats: int = 5) -> float:
+    a, b = torch.randn(n, n, device=device, dtype=dtype), torch.randn(n, n, device=device, dtype=dtype)
     return 2 * n ** 3 / median_time(lambda: a @ b, repeats, device)
 
 
 def collection_rates(task: str, fast_render: bool, device, repeats: int, steps: int = 200) -> tuple[float, float]:
     """Agent steps/s of the collection loop (policy + environment) and of the bare environment
     (step + render, random actions): medians over `repeats` interleaved episodes of each."""
-    cfg = c2rl.Config(task=task, fast_render=fast_render)
+    cfg = c2rl.Config(task=task, fast_render=fast_render, plan_lr=0.0, precision="fp32")  # the plain actor
     env = c2rl.DMCEnv(task, 0, cfg.action_repeat, steps * cfg.action_repeat, 64, 0, fast_render)
     agent = c2rl.Agent(cfg, env.action_dim).to(device)
     rng = np.random.default_rng(0)
@@ -85,8 +98,9 @@ def main():
     args = p.parse_args()
     if args.repeats < 1 or args.warmup < 0:
         p.error("--repeats must be >= 1 and --warmup >= 0")
-    try:
+    try:  # everything checked before minutes of timing
         device = c2rl.resolve_device(args.device)
+        c2rl.task_parts(args.task)
     except ValueError as e:
         p.error(str(e))
     c2rl.keep_freed_memory()
@@ -97,14 +111,34 @@ def main():
     r = {"machine": f"{platform.processor() or platform.machine()}, {threads} CPU threads"
                     + (f", {torch.cuda.get_device_name()}" if device.type == "cuda" else ""),
          "device": str(device)}
+    auto, why = c2rl.resolve_precision("auto", device)
+    r["precision_auto"] = f"{auto} ({why})"
     for preset in ("paper", "cpu"):
-        cfg = c2rl.Config(**{**c2rl.presets(preset, "reacher_easy"), "preset": preset})
-        agent = c2rl.Agent(cfg, 2).to(device)
-        wm, beh = c2rl.time_update(agent, cfg, device, repeats=args.repeats, warmup=args.warmup)
-        r[f"world_model_s_{preset}"], r[f"behaviour_s_{preset}"], r[f"update_s_{preset}"] = wm, beh, wm + beh
+        for precision in ("fp32", "bf16"):
+            cfg = c2rl.Config(**{**c2rl.presets(preset, "reacher_easy"), "preset": preset, "precision": precision})
+            agent = c2rl.Agent(cfg, 2).to(device)
+            wm, beh = c2rl.time_update(agent, cfg, device, repeats=args.repeats, warmup=args.warmup)
+            key = f"{preset}_{precision}"
+            r[f"world_model_s_{key}"], r[f"behaviour_s_{key}"], r[f"update_s_{key}"] = wm, beh, wm + beh
+            del agent
+        for k in ("world_model_s", "behaviour_s", "update_s"):  # what --precision auto runs
+            r[f"{k}_{preset}"] = r[f"{k}_{preset}_{auto}"]
         r[f"update_gflop_{preset}"] = update_flops(cfg, device) / 1e9
-    r["matmul_gflops"] = matmul_rate(device) / 1e9
-    r["update_share_of_matmul_rate_paper"] = r["update_gflop_paper"] / r["update_s_paper"] / r["matmul_gflops"]
+        r[f"bf16_speedup_{preset}"] = r[f"update_s_{preset}_fp32"] / r[f"update_s_{preset}_bf16"]
+    r["matmul_gflops"] = r["matmul_gflops_fp32"] = matmul_rate(device) / 1e9
+    r["matmul_gflops_bf16"] = matmul_rate(device, torch.bfloat16) / 1e9
+    for precision in ("fp32", "bf16"):
+        rate = r["update_gflop_paper"] / r[f"update_s_paper_{precision}"]
+        r[f"update_gflops_paper_{precision}"] = rate
+        r[f"update_share_of_fp32_peak_paper_{precision}"] = rate / r["matmul_gflops_fp32"]
+        r[f"update_share_of_bf16_peak_paper_{precision}"] = rate / r["matmul_gflops_bf16"]
+    r["update_share_of_matmul_rate_paper"] = r["update_gflop_paper"] / r["update_s_paper"] / r[f"matmul_gflops_{auto}"]
+    cpu = c2rl.presets("cpu", "reacher_easy")
+    for name, kw in (("fp32", {"precision": "fp32", "plan_lr": 0.0}), ("bf16", {"precision": "bf16", "plan_lr": 0.0}),
+                     ("fp32_plan", {"precision": "fp32", "plan_lr": 0.003})):
+        cfg = c2rl.Config(**{**cpu, **kw})
+        with c2rl.autocast(cfg, device.type):
+            r[f"acting_ms_cpu_{name}"] = acting_ms(cfg, device, args.repeats)
     for fast in (False, True):
         collect, bare = collection_rates(args.task, fast, device, args.repeats)
         suffix = "_fast_render" if fast else ""
@@ -120,13 +154,19 @@ def main():
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}))
         return
     print(f"c2rl benchmark on {r['machine']} ({device}), medians of {args.repeats} after {args.warmup} warm-up updates")
-    rows = [("update, paper (50 x 50)", f"{r['update_s_paper']:.2f} s",
-             f"world model {r['world_model_s_paper']:.2f} s + behaviour {r['behaviour_s_paper']:.2f} s"),
-            ("update, cpu preset", f"{r['update_s_cpu']:.2f} s",
-             f"world model {r['world_model_s_cpu']:.2f} s + behaviour {r['behaviour_s_cpu']:.2f} s"),
-            ("update FLOPs, paper", f"{r['update_gflop_paper']:.0f} GFLOP",
-             f"{r['update_gflop_paper'] / r['update_s_paper']:.0f} GFLOP/s = "
-             f"{100 * r['update_share_of_matmul_rate_paper']:.0f}% of the {r['matmul_gflops']:.0f} GFLOP/s fp32 matmul rate"),
+    rows = [(f"update, {preset} {precision}", f"{r[f'update_s_{preset}_{precision}']:.3f} s",
+             f"world model {r[f'world_model_s_{preset}_{precision}']:.3f} s + behaviour "
+             f"{r[f'behaviour_s_{preset}_{precision}']:.3f} s")
+            for preset in ("paper", "cpu") for precision in ("fp32", "bf16")]
+    rows += [("bf16 speed-up", f"{r['bf16_speedup_paper']:.2f}x paper", f"{r['bf16_speedup_cpu']:.2f}x cpu preset; "
+              f"--precision auto: {r['precision_auto']}"),
+             ("update FLOPs, paper", f"{r['update_gflop_paper']:.0f} GFLOP",
+              f"fp32 {r['update_gflops_paper_fp32']:.0f} GFLOP/s ({100 * r['update_share_of_fp32_peak_paper_fp32']:.0f}% "
+              f"of the {r['matmul_gflops_fp32']:.0f} GFLOP/s fp32 matmul rate); bf16 "
+              f"{r['update_gflops_paper_bf16']:.0f} GFLOP/s ({100 * r['update_share_of_bf16_peak_paper_bf16']:.0f}% "
+              f"of the {r['matmul_gflops_bf16']:.0f} GFLOP/s bf16 rate)"),
+             ("acting step, cpu preset", f"{r['acting_ms_cpu_fp32']:.2f} ms",
+              f"bf16 {r['acting_ms_cpu_bf16']:.2f} ms; with the plan step (fp32) {r['acting_ms_cpu_fp32_plan']:.2f} ms"),
             ("collection, standard render", f"{r['collect_steps_per_s']:.1f} steps/s",
              f"bare env step+render {r['env_steps_per_s']:.1f}/s, ratio {r['collect_over_env']:.2f}"),
             ("collection, --fast-render", f"{r['collect_steps_per_s_fast_render']:.1f} steps/s",

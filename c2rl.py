@@ -983,20 +983,21 @@ def episode_files(directory: Path) -> list[tuple[int, Path]]:
     return sorted((int(p.name.split("-")[0]), p) for p in directory.glob("[0-9]*-[0-9]*.npz"))
 
 
-def load_checkpoint(run_dir: Path) -> dict:
-    """checkpoints/latest.pt of a run directory, or ValueError with one line."""
+def load_checkpoint(run_dir: Path, prefix: str = "--resume ") -> dict:
+    """checkpoints/latest.pt of a run directory, or ValueError with one line (prefix + run_dir: why)."""
     path = Path(run_dir) / "checkpoints" / "latest.pt"
+    where = f"{prefix}{run_dir}"
     if not path.exists():
-        what = "not a run directory" if not (Path(run_dir) / "config.json").exists() else "no checkpoint"
-        raise ValueError(f"--resume {run_dir}: {what} (no {path})")
+        what = "not a c2rl run directory" if not (Path(run_dir) / "config.json").exists() else "no checkpoint"
+        raise ValueError(f"{where}: {what} (no {path})")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
         ckpt["config"], ckpt["agent"], ckpt["counters"]
     except Exception as e:
-        raise ValueError(f"--resume {run_dir}: checkpoint {path} is unreadable ({type(e).__name__})") from None
+        raise ValueError(f"{where}: checkpoint {path} is unreadable ({type(e).__name__})") from None
     unknown = sorted(set(ckpt["config"]) - {f.name for f in dataclasses.fields(Config)})
     if unknown:
-        raise ValueError(f"--resume {run_dir}: the checkpoint was written by another version of c2rl "
+        raise ValueError(f"{where}: the checkpoint was written by another version of c2rl "
                          f"(unknown settings: {', '.join(unknown)})")
     return ckpt
 
@@ -1070,7 +1071,8 @@ class RunDir:
     def __init__(self, cfg: Config):
         self.path = Path(cfg.resume or cfg.logdir or default_logdir(cfg))
         self.ckpt = load_checkpoint(self.path) if cfg.resume else None
-        if self.ckpt is None and self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
+        if self.ckpt is None and self.path.exists() and (not self.path.is_dir() or
+                                                         any(p.is_file() for p in self.path.rglob("*"))):
             held = "already holds a run" if (self.path / "checkpoints" / "latest.pt").exists() else "is not empty"
             raise ValueError(f"--logdir {self.path} {held}; continue a run there with --resume {self.path}, "
                              f"or choose a new directory")
@@ -1127,7 +1129,12 @@ class RunDir:
     def checkpoint(self, run: Run, log: "Logger | None", wall_s: float):
         run.counters["metrics_bytes"] = self.metrics.stat().st_size if self.metrics.exists() else 0
         run.counters["wall_s"] = wall_s
-        atomic_write(self.path / "checkpoints" / "latest.pt", lambda p: torch.save(run.state_dict(), p))
+        try:  # the previous checkpoint stays whole until the new one has been written in full
+            atomic_write(self.path / "checkpoints" / "latest.pt", lambda p: torch.save(run.state_dict(), p))
+        except (OSError, RuntimeError) as e:
+            raise ValueError(f"cannot write a checkpoint to {self.path / 'checkpoints'} "
+                             f"({str(e).splitlines()[0] if str(e) else type(e).__name__}); "
+                             f"the last one is intact") from None
         if log is not None:
             log.flush_tensorboard()  # events reach TensorBoard only once a checkpoint covers them
 
@@ -1329,6 +1336,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def new_config(given: dict) -> Config:
+    """Explicit flags {name: value} over their preset (auto resolved for the device asked for)."""
+    preset = given.get("preset", Config.preset)
+    if preset == "auto":
+        preset = auto_preset(given.get("device", Config.device))[0]
+    return Config(**{**presets(preset, given.get("task", Config.task)), **given, "preset": preset})
+
+
 def parse_config(argv=None) -> Config:
     """argv -> validated Config (preset first, then explicit flags); exits 2 on bad input."""
     parser = build_parser()
@@ -1346,10 +1361,7 @@ def parse_config(argv=None) -> Config:
                                  f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE_CHANGES[1:])} may change")
             cfg = Config(**{**saved, **given, "logdir": given["resume"]})
         else:
-            preset = given.get("preset", Config.preset)
-            if preset == "auto":
-                preset = auto_preset(given.get("device", Config.device))[0]
-            cfg = Config(**{**presets(preset, given.get("task", Config.task)), **given, "preset": preset})
+            cfg = new_config(given)
         validate(cfg)
     except ValueError as e:
         parser.error(str(e))

@@ -63,7 +63,16 @@ def mean_std_curve(runs: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return grid, values.mean(0), values.std(0)
 
 
+def check_out(out) -> Path:
+    """An output file's directory must exist (ValueError with one line)."""
+    parent = Path(out).resolve().parent
+    if not parent.is_dir():
+        raise ValueError(f"--out {out}: the directory {parent} does not exist")
+    return Path(out)
+
+
 def plot(run_dirs: list[str], out: str, title: str = "") -> Path:
+    check_out(out)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -140,7 +149,7 @@ def summarize(sims: dict) -> dict:
 
 
 def load_agent(run_dir: Path):
-    ckpt = c2rl.load_checkpoint(run_dir)
+    ckpt = c2rl.load_checkpoint(run_dir, prefix="")
     cfg = c2rl.Config(**ckpt["config"])
     agent = c2rl.Agent(cfg, ckpt["action_dim"])
     agent.load_state_dict(ckpt["agent"])
@@ -148,6 +157,10 @@ def load_agent(run_dir: Path):
 
 
 def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, seed: int = 0) -> dict:
+    if max_episodes < 2:
+        raise ValueError(f"--episodes must be >= 2 (pairs come from different episodes), got {max_episodes}")
+    if out is not None:
+        check_out(out)
     agent, cfg, ckpt = load_agent(run_dir)
     files = c2rl.episode_files(Path(run_dir) / "episodes")[-max_episodes:]
     if len(files) < 2:
@@ -269,8 +282,23 @@ def run_one(cmd: list[str], log_path: str) -> int:
         return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=HERE).returncode
 
 
+def check_grid(tasks, methods, betas, seeds, passthrough: list[str]):
+    """Every run's flags through c2rl.py's own parser and validation, before anything is written:
+    ValueError with one line for the first bad one."""
+    parser = c2rl.build_parser()
+    parser.error = lambda message: (_ for _ in ()).throw(ValueError(message))  # raise, don't exit
+    if owned := [a for a in ("--logdir", "--resume") if a in passthrough]:
+        raise ValueError(f"{owned[0]} is set by the sweep (one directory per run under its --logdir)")
+    for spec in grid(tasks, methods, betas, seeds):
+        try:
+            c2rl.validate(c2rl.new_config(vars(parser.parse_args([*spec["args"], *passthrough]))))
+        except ValueError as e:
+            raise ValueError(f"run {spec['name']}: {e}") from None
+
+
 def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], parallel: int = 1,
           ray_address: str | None = None, quiet: bool = False) -> dict:
+    check_grid(tasks, methods, betas, seeds, passthrough)
     root.mkdir(parents=True, exist_ok=True)
     (root / "logs").mkdir(exist_ok=True)
     if "--threads" not in passthrough:  # share the cores between concurrent runs

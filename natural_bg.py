@@ -95,6 +95,8 @@ def load_arrays(path: Path, size: int, max_videos: int, max_frames: int) -> list
     if data.ndim != 5 or data.shape[2] not in (1, 3):
         raise VideoSourceError(f"{path}: expected an array shaped (videos, frames, C, H, W) with C = 1 or 3, "
                                f"got {data.shape}")
+    if 0 in data.shape:
+        raise VideoSourceError(f"{path}: the array {data.shape} holds no frames")
     data = data[:max_videos, :max_frames]
     if data.dtype != np.uint8:
         data = np.clip(data * 255 if data.max() <= 1 else data, 0, 255).astype(np.uint8)
@@ -204,18 +206,26 @@ def load_source(path: str | Path | None, size: int, split: str = "train", max_vi
 # --- preview ------------------------------------------------------------------------------------
 
 def preview(task: str, out: str, video_dir: str | None, steps: int, seed: int, size: int = 64):
+    """A strip of standard, mask and natural frames of a dm_control task under random actions."""
     import imageio.v3 as iio
-    import c2rl
-    env = c2rl.DMCEnv(task, seed, 2, 1000, size, 0)
+    from dm_control import suite
+    if steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {steps}")
+    if not Path(out).resolve().parent.is_dir():
+        raise ValueError(f"--out {out}: the directory {Path(out).resolve().parent} does not exist")
+    parts = [(d, t) for d, t in suite.ALL_TASKS if f"{d}_{t}" == task]
+    if not parts:
+        raise ValueError(f"unknown task {task!r} (dm_control suite tasks are domain_task, e.g. walker_walk)")
+    env = suite.load(*parts[0], task_kwargs={"random": seed})
     source = load_source(video_dir, size, "train")
     rng = np.random.default_rng(seed)
     env.reset()
     source.reset(rng)
-    columns = []
+    spec, columns = env.action_spec(), []
     for _ in range(steps):
-        for _ in range(4):
-            env.step(rng.uniform(-1, 1, env.action_dim))
-        frame, mask = env.render(), background_mask(env.env.physics, size, size)
+        for _ in range(8):
+            env.step(rng.uniform(spec.minimum, spec.maximum))
+        frame, mask = env.physics.render(size, size, camera_id=0), background_mask(env.physics, size, size)
         columns.append(np.concatenate([frame, np.repeat(mask[..., None] * 255, 3, -1).astype(np.uint8),
                                        composite(frame, mask, source.next())], 0))
     strip = np.concatenate(columns, 1).repeat(2, 0).repeat(2, 1)  # x2 so the pixels can be seen

@@ -1277,6 +1277,186 @@ def test_run_unwritable_logdir_exits_2(tmp_path):
     assert r.returncode == 2 and "not writable" in r.stderr and "Traceback" not in r.stderr
 
 
+def sigint_on_call(monkeypatch, name, when, only=lambda *a, **k: True):
+    """c2rl.<name> sends this process SIGINT at its `when`-th call that `only` accepts (1-based)."""
+    real, count = getattr(c2rl, name), [0]
+
+    def wrapper(*a, **k):
+        if only(*a, **k):
+            count[0] += 1
+            if count[0] == when:
+                os.kill(os.getpid(), signal.SIGINT)  # the handler raises at the next bytecode
+        return real(*a, **k)
+    monkeypatch.setattr(c2rl, name, wrapper)
+
+
+def tb_steps(logdir) -> dict:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(logdir))
+    acc.Reload()
+    return {tag: [e.step for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+INTERRUPT_RUN = dict(steps=600, train_steps=20, eval_every=200, deterministic=True, threads=1)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    cfg = tiny_cfg(tmp_path_factory.mktemp("ref"), **INTERRUPT_RUN)
+    c2rl.train(cfg, quiet=True)
+    return rows_without_wall(cfg.logdir)
+
+
+@pytest.mark.parametrize("where", ["training phase", "evaluation"])
+def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, tmp_path, monkeypatch, uninterrupted):
+    cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
+    if where == "training phase":  # in the middle of the phase that ends at env step 300
+        sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
+    else:  # during the evaluation at env step 400
+        sigint_on_call(monkeypatch, "run_episode", 3, only=lambda env, agent, device, explore, *a: not explore)
+    with pytest.raises(c2rl.Interrupted):
+        c2rl.train(cfg, quiet=True)
+    monkeypatch.undo()
+    wall_before = max(r.get("wall_s", 0) for r in read_metrics(cfg.logdir))
+    c2rl.train(dataclasses.replace(cfg, resume=cfg.logdir), quiet=True)
+    assert rows_without_wall(cfg.logdir) == uninterrupted  # nothing lost, nothing twice, same numbers
+    walls = [r["wall_s"] for r in read_metrics(cfg.logdir) if "wall_s" in r]
+    assert walls == sorted(walls) and walls[-1] > wall_before  # wall time carries on over the resume
+    steps = tb_steps(cfg.logdir)
+    assert steps["charts/eval_return"] == [r["env_steps"] for r in uninterrupted if "eval_return" in r]
+    assert steps["losses/sscl"] == [r["env_steps"] for r in uninterrupted if "loss_sscl" in r]  # each step once
+
+
+@pytest.fixture
+def interrupted_run(tmp_path, monkeypatch):
+    """A tiny run stopped by SIGINT mid-phase: it has rows and an episode after its checkpoint."""
+    cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
+    sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
+    with pytest.raises(c2rl.Interrupted):
+        c2rl.train(cfg, quiet=True)
+    monkeypatch.undo()
+    d = Path(cfg.logdir)
+    assert d.joinpath("metrics.jsonl").stat().st_size > c2rl.load_checkpoint(d)["counters"]["metrics_bytes"]
+    return d
+
+
+def main_fails(argv, capsys, message, code=2):
+    try:
+        got = c2rl.main([str(a) for a in argv])
+    except SystemExit as e:  # a usage error, raised by the parser
+        got = e.code
+    assert got == code
+    err = "\n".join(line for line in capsys.readouterr().err.strip().splitlines() if "%|" not in line)  # no bars
+    assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_run_resume_with_a_corrupt_episode_exits_2_before_changing_anything(interrupted_run, capsys):
+    first = c2rl.episode_files(interrupted_run / "episodes")[0][1]
+    first.write_bytes(b"not a zip")
+    before = dir_snapshot(interrupted_run)
+    main_fails(["--resume", interrupted_run], capsys, "unreadable")
+    assert dir_snapshot(interrupted_run) == before
+
+
+def test_run_resume_with_missing_episodes_exits_2_unless_allowed(interrupted_run, capsys):
+    c2rl.episode_files(interrupted_run / "episodes")[1][1].unlink()
+    before = dir_snapshot(interrupted_run)
+    main_fails(["--resume", interrupted_run], capsys, "missing")
+    assert dir_snapshot(interrupted_run) == before
+    assert c2rl.main(["--resume", str(interrupted_run), "--allow-missing-episodes"]) == 0
+    assert c2rl.load_checkpoint(interrupted_run)["counters"]["finished"]
+
+
+def test_run_checkpoint_from_another_version_exits_2(interrupted_run, capsys):
+    path = interrupted_run / "checkpoints" / "latest.pt"
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["config"]["flux_capacitor"] = 1
+    torch.save(ckpt, path)
+    before = dir_snapshot(interrupted_run)
+    main_fails(["--resume", interrupted_run], capsys, "another version")
+    assert dir_snapshot(interrupted_run) == before
+
+
+def test_run_resume_refuses_another_logdir_and_names_what_may_change(interrupted_run, tmp_path, capsys):
+    main_fails(["--resume", interrupted_run, "--logdir", tmp_path / "elsewhere"], capsys, "drop --logdir")
+    assert not (tmp_path / "elsewhere").exists()
+    err = main_fails(["--resume", interrupted_run, "--beta", "0.5"], capsys, "beta")
+    assert "--steps, --device, --threads" in err and "--logdir" not in err
+
+
+def test_run_a_directory_with_files_but_no_checkpoint_is_never_overwritten(tmp_path, capsys):
+    d = tmp_path / "old"
+    (d / "episodes").mkdir(parents=True)
+    (d / "metrics.jsonl").write_text('{"env_steps": 0, "eval_return": 1.0}\n')
+    (d / "episodes" / "000000-10.npz").write_bytes(b"x")
+    before = dir_snapshot(d)
+    main_fails(["--preset", "tiny", "--logdir", d], capsys, "is not empty")
+    assert dir_snapshot(d) == before
+    (tmp_path / "empty" / "episodes").mkdir(parents=True)  # a run stopped before writing anything
+    assert c2rl.main(["--preset", "tiny", "--steps", "100", "--logdir", str(tmp_path / "empty")]) == 0
+
+
+def test_run_unusable_run_subdirectory_exits_2_before_changing_anything(interrupted_run, capsys):
+    import shutil
+    shutil.rmtree(interrupted_run / "videos")
+    (interrupted_run / "videos").write_text("")  # a file where a directory must be
+    before = dir_snapshot(interrupted_run)
+    main_fails(["--resume", interrupted_run], capsys, "not writable")
+    assert dir_snapshot(interrupted_run) == before
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes through permission bits")
+def test_run_read_only_checkpoints_exits_2_and_keeps_the_checkpoint(interrupted_run, capsys):
+    (interrupted_run / "checkpoints").chmod(0o500)
+    try:
+        main_fails(["--resume", interrupted_run], capsys, "not writable")
+    finally:
+        (interrupted_run / "checkpoints").chmod(0o700)
+
+
+def test_run_a_checkpoint_that_cannot_be_written_is_one_line_and_the_last_one_survives(interrupted_run, capsys, monkeypatch):
+    before = (interrupted_run / "checkpoints" / "latest.pt").read_bytes()
+    monkeypatch.setattr(torch, "save", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("disk full\nmore")))
+    main_fails(["--resume", interrupted_run], capsys, "cannot write a checkpoint")
+    assert (interrupted_run / "checkpoints" / "latest.pt").read_bytes() == before
+
+
+def test_messages_of_the_other_tools_explain_the_bad_input(tmp_path, capsys):
+    import experiments
+    assert experiments.main(["plot", str(tmp_path), "--out", str(tmp_path / "no" / "c.png")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert experiments.main(["analyze", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "not a c2rl run directory" in err and "--resume" not in err
+    assert experiments.main(["analyze", str(tmp_path), "--episodes", "0"]) == 2
+    assert "--episodes" in capsys.readouterr().err
+    assert natural_bg.main(["--steps", "0"]) == 2
+    assert "--steps must be >= 1" in capsys.readouterr().err
+    assert natural_bg.main(["--out", str(tmp_path / "no" / "p.png")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    np.save(tmp_path / "empty.npy", np.zeros((1, 0, 3, 64, 64), np.uint8))
+    with pytest.raises(natural_bg.VideoSourceError, match="holds no frames"):
+        natural_bg.load_arrays(tmp_path / "empty.npy", 64, 10, 10)
+
+
+def test_bench_unknown_task_is_a_usage_error_before_any_timing():
+    t0 = time.time()
+    r = subprocess.run([sys.executable, str(HERE / "bench_c2rl.py"), "--task", "nosuch"], capture_output=True, text=True)
+    assert r.returncode == 2 and "unknown task" in r.stderr and "Traceback" not in r.stderr
+    assert time.time() - t0 < 60
+
+
+@pytest.mark.parametrize("bad", [["--tasks", "nosuch_task"], ["--tasks", "reacher_easy", "--bta", "1"],
+                                 ["--tasks", "reacher_easy", "--batch-size", "0"]])
+def test_sweep_with_bad_input_exits_2_and_writes_nothing(bad, tmp_path, capsys):
+    import experiments
+    assert experiments.main(["sweep", *bad, "--logdir", str(tmp_path / "root"), "--preset", "tiny"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "experiments: error" in err
+    assert not (tmp_path / "root").exists()
+
+
 def test_experiments_plot_groups_seeds_into_mean_and_std(tmp_path):
     import experiments
     for seed, offset in ((0, 0.0), (1, 10.0)):
