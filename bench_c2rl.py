@@ -42,15 +42,23 @@ def acting_ms(cfg: c2rl.Config, device, repeats: int, steps: int = 50) -> float:
     return 1000 * median_time(episode, repeats, device) / steps
 
 
+def count_flops(fn) -> int:
+    """FLOPs of fn() in matmuls and convolutions (2 per multiply-add), forward and backward."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
 def update_flops(cfg: c2rl.Config, device) -> float:
     """FLOPs of one world-model + behaviour update (matmuls and convolutions, forward and backward)."""
     agent = c2rl.Agent(cfg, 2).to(device)
     opts = c2rl.make_optimizers(agent, cfg)
     batch = c2rl.synthetic_batch(cfg, 2, device)
-    with FlopCounterMode(display=False) as counter:
+
+    def update():
         _, post = c2rl.update_world_model(agent, opts, batch, cfg)
         c2rl.update_behaviour(agent, opts, post, cfg)
-    return float(counter.get_total_flops())
+    return float(count_flops(update))
 
 
 def matmul_rate(device, dtype=torch.float32, n: int = 2048, repeats: int = 5) -> float:

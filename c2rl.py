@@ -10,22 +10,31 @@ reconstruction, from reward likelihood, a KL term and two contrastive losses:
 
 Equation -> function (the tests carry the same numbers: test_eq10_..., test_eq12_...):
     Eq. 1        RSSM.deter_step / RSSM.prior / RSSM.obs_step / RSSM.observe, WorldModel.reward
-    Eq. 4, 9     sscl_loss on sequence_logits      (SSCL, compatibility f_θ1)
+    Eq. 4, 9     sscl_loss on sequence_logits      (SSCL, compatibility f_θ1, CVRL's layers)
     Eq. 5, 9     dscl_loss on batch_logits         (DSCL, compatibility f_θ2); cvrl_loss (CVRL)
-    Eq. 9        world_model_loss                  (the whole world-model objective)
+    Eq. 9        world_model_loss, kl_normal       (the whole world-model objective)
     Eq. 10       limited_returns, discretize_returns, ReturnRange (R_min / R_max)
     Eq. 11       Actor
-    Eq. 12       lambda_return
-    Eq. 13, 14   behaviour_loss, update_behaviour
+    Eq. 12       lambda_return, imagined_returns
+    Eq. 13, 14   imagine, behaviour_loss, update_behaviour
+    Sec. 3 (MPC) plan_action                       (CVRL's one gradient step on the first action)
     Eq. 15       experiments.py (cosine similarity of latent pairs)
 
 Readings where the paper is ambiguous (each pinned by a test):
     - Eq. 10 is implemented as written, without -R_min in the numerator.
     - Eq. 9's sums over t are batch-and-time means, as in CVRL's and Dreamer's code.
-    - Sec. 3 mentions MPC, Sec. 3.2 and Eq. 11-14 describe Dreamer's actor-critic in imagination;
-      we implement the latter, which is what the paper's equations and CVRL's code do.
+    - Sec. 3 says C2RL acts by MPC "as CVRL does", Sec. 3.2 and Eq. 11-14 describe Dreamer's
+      actor-critic: both, as CVRL's code does — the actor-critic learns in imagination, and every
+      acting step refines the actor's action by one gradient-ascent step on its imagined λ-return
+      (--plan-lr, CVRL's traj_opt_lr 0.003; 0 acts with the actor alone).
+    - The actor sees stop_gradient(z) while imagining (Dreamer's and CVRL's _imagine_ahead).
+    - Initialisation is Keras' (Glorot-uniform, zero biases, orthogonal recurrent kernel), as in
+      both codebases; f_θ1 and f_θ2 have CVRL's ContrastiveObsModel layers.
+    - The evaluation action is tanh(μ) (Actor.mode), not Dreamer's most likely of 100 samples.
     - The InfoNCE denominators include the positive itself (an anchor is always its own positive).
     - Free nats clamp the batch-mean KL, as Dreamer v1 does.
+    - Mixed precision (--precision bf16, danijar/dreamer's --precision 16 in bf16): layers in bf16,
+      weights, scores, log-likelihoods, KL, returns and gradient norms in float32 (autocast).
 
 Dimension legend: T sequence length, B batch, N = T·B flattened samples, H imagination
 horizon, A action size, E embedding size, D compatibility size, F = stoch + deter feature size.
@@ -1322,8 +1331,9 @@ class Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(
-        description="C2RL: Constrained Contrastive RL from dm_control pixels. Defaults are the "
-                    "paper preset; --preset cpu|tiny changes several at once, explicit flags win.",
+        description="C2RL: Constrained Contrastive RL from dm_control pixels. The defaults shown "
+                    "are the paper's; --preset auto (the default) runs the paper preset on a CUDA "
+                    "device and the cpu preset on a CPU; explicit flags win over any preset.",
         argument_default=argparse.SUPPRESS)
     for f in dataclasses.fields(Config):
         flag = "--" + f.name.replace("_", "-")

@@ -217,7 +217,9 @@ def test_eq9_sscl_of_one_sequence_ignores_every_other_sequence(logits, seed):
     assert c2rl.sscl_loss(logits).item() == pytest.approx(sum(per_seq) / B, rel=1e-9)
     other = logits.clone()
     other[1:] = torch.randn(*other[1:].shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-    assert c2rl.sscl_loss(other[:1]).item() == per_seq[0]
+    # the batch loss of the changed batch, less the other sequences' own losses, is sequence 0's loss
+    rest = sum(c2rl.sscl_loss(other[b:b + 1]).item() for b in range(1, B))
+    assert B * c2rl.sscl_loss(other).item() - rest == pytest.approx(per_seq[0], rel=1e-9, abs=1e-9)
 
 
 def test_eq9_sscl_logits_pair_latents_and_embeddings_inside_each_sequence():
@@ -292,9 +294,7 @@ def test_eq9_dscl_ignores_a_relabelling_of_bins(lb, perm):
 def test_eq9_dscl_never_increases_when_a_negative_becomes_a_positive(lb, data):
     logits, bins = lb
     labels = sorted(set(bins.tolist()))
-    if len(labels) < 2:
-        return
-    a, b = data.draw(st.sampled_from(labels)), data.draw(st.sampled_from(labels))
+    a, b = data.draw(st.sampled_from(labels)), data.draw(st.sampled_from(labels))  # a = b with one label
     merged = torch.where(bins == b, torch.tensor(a), bins)  # every b-b negative pair now a positive
     assert c2rl.dscl_loss(logits, merged).item() <= c2rl.dscl_loss(logits, bins).item() + 1e-12
 
@@ -338,13 +338,25 @@ def test_eq1_encoder_maps_64x64_frames_to_1024_at_paper_size():
 def test_eq9_world_model_loss_is_sscl_plus_reward_nll_plus_clamped_kl_plus_beta_dscl():
     agent, cfg = small_agent(beta=0.7)
     batch = small_batch(cfg)
+    agent.double()
+    batch["action"], batch["reward"] = batch["action"].double(), batch["reward"].double()
     torch.manual_seed(1)
     loss, m, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
-    expected = m["loss_sscl"] + m["loss_reward"] + torch.clamp(m["kl"], min=cfg.free_nats) + 0.7 * m["loss_dscl"]
-    torch.testing.assert_close(loss, expected)
-    mean = agent.wm.reward(c2rl.features(post)).squeeze(-1)
-    nll = -torch.distributions.Normal(mean, 1.0).log_prob(batch["reward"]).mean()
-    torch.testing.assert_close(m["loss_reward"], nll)
+    # the oracle, from the posterior states and the embeddings alone
+    T, B = batch["reward"].shape
+    e = agent.wm.encoder(batch["obs"]).detach()  # [T, B, E]
+    z = torch.cat([post["stoch"], post["deter"]], -1).detach()  # [T, B, F]
+    g1, k1 = o_mlp(agent.wm.f1.g, z), o_mlp(agent.wm.f1.k, e)  # [T, B, D]
+    seq = torch.stack([torch.stack([torch.stack([g1[i, b] @ k1[j, b] for j in range(T)]) for i in range(T)])
+                       for b in range(B)])  # [B, T, T]
+    g2, k2 = o_mlp(agent.wm.f2.g, z).reshape(T * B, -1), o_mlp(agent.wm.f2.k, e).reshape(T * B, -1)
+    sscl, dscl = sscl_oracle(seq), dscl_oracle(g2 @ k2.T, batch["bins"].reshape(-1).tolist())
+    nll = -torch.distributions.Normal(o_mlp(agent.wm.reward, z)[..., 0], 1.0).log_prob(batch["reward"]).mean().item()
+    kl = torch.distributions.kl_divergence(torch.distributions.Normal(post["post_mean"], post["post_std"]),
+                                           torch.distributions.Normal(post["prior_mean"], post["prior_std"])).sum(-1).mean().item()
+    for name, want in (("loss_sscl", sscl), ("loss_dscl", dscl), ("loss_reward", nll), ("kl", kl)):
+        assert m[name].item() == pytest.approx(want, rel=1e-9), name
+    assert loss.item() == pytest.approx(sscl + nll + max(kl, cfg.free_nats) + 0.7 * dscl, rel=1e-9)
 
 
 def test_eq9_kl_below_free_nats_gives_no_gradient():
@@ -394,7 +406,8 @@ def test_eq11_actor_samples_lie_in_the_action_box_and_the_mode_is_tanh_of_the_me
     feat = 3 * torch.randn(100, cfg.stoch_size + cfg.deter_size)
     a = agent.actor.sample(feat)
     assert a.shape == (100, 2) and (a.abs() <= 1).all()
-    torch.testing.assert_close(agent.actor.mode(feat), torch.tanh(agent.actor(feat)[0]))
+    torch.testing.assert_close(agent.actor.mode(feat),
+                               torch.tanh(o_actor(agent.actor, feat)[0]))
 
 
 def test_eq13_actor_loss_leaves_world_model_gradients_and_weights_untouched():
@@ -942,6 +955,56 @@ def test_kept_heap_holds_a_freed_64mb_activation_for_the_next_update():
     assert kept_mb("keep") > 60
 
 
+class FakeSuite:
+    """A dm_control environment stand-in that records the actions it is stepped with."""
+
+    def __init__(self, rewards, last_at=None):
+        self.rewards, self.last_at, self.actions = rewards, last_at, []
+
+    def reset(self):
+        self.actions = []
+
+    def step(self, action):
+        self.actions.append(np.array(action))
+        n = len(self.actions)
+        last = self.last_at is not None and n >= self.last_at
+        return type("TimeStep", (), {"reward": self.rewards[n - 1], "last": lambda self: last})()
+
+
+def fake_env(rewards, repeat, time_limit, last_at=None):
+    env = c2rl.DMCEnv("reacher_easy", 0, repeat, time_limit, 64, 0, True)
+    env.env, env.low, env.high = FakeSuite(rewards, last_at), np.array([-2.0, 0.0]), np.array([2.0, 4.0])
+    env.render = lambda: np.zeros((64, 64, 3), np.uint8)
+    return env
+
+
+def test_env_rescales_actions_to_the_spec_sums_rewards_over_the_repeat_and_keeps_the_time_limit():
+    env = fake_env([1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0], repeat=3, time_limit=9)
+    _, reward, done = env.step(np.array([0.5, -1.0]))
+    assert reward == 7.0 and not done  # 1 + 2 + 4: the rewards of the three repeated steps
+    assert all(np.array_equal(a, [1.0, 0.0]) for a in env.env.actions) and len(env.env.actions) == 3  # low + (a+1)/2 (high-low)
+    env.step(np.array([1.0, 1.0]))
+    assert np.array_equal(env.env.actions[-1], [2.0, 4.0])
+    _, reward, done = env.step(np.array([-1.0, 0.0]))
+    assert reward == 64.0 + 128.0 + 256.0 and done  # 9 env steps = 3 agent steps: the time limit
+    early = fake_env([1.0] * 9, repeat=3, time_limit=9, last_at=2)
+    _, reward, done = early.step(np.zeros(2))
+    assert reward == 2.0 and done and len(early.env.actions) == 2  # the episode ended inside the repeat
+    ep = c2rl.run_episode(fake_env([0.5] * 30, repeat=2, time_limit=20), None, None, True, 0, rng=np.random.default_rng(0))
+    assert len(ep["reward"]) == 11 and ep["reward"][0] == 0 and np.all(ep["reward"][1:] == 1.0)  # o_0, then 10 steps
+
+
+def test_to_device_makes_numpy_batches_time_major():
+    rng = np.random.default_rng(0)
+    sample = {"obs": rng.integers(0, 256, (3, 5, 64, 64, 3), dtype=np.uint8), "reward": rng.random((3, 5)).astype(np.float32)}
+    out = c2rl.to_device(sample, torch.device("cpu"))
+    assert out["obs"].shape == (5, 3, 64, 64, 3) and out["obs"].dtype == torch.uint8
+    for b in range(3):
+        for t in range(5):
+            assert np.array_equal(out["obs"][t, b].numpy(), sample["obs"][b, t])
+            assert out["reward"][t, b].item() == sample["reward"][b, t]
+
+
 # --- config and CLI -----------------------------------------------------------------------------
 
 def test_presets_override_and_explicit_flags_win():
@@ -1015,7 +1078,7 @@ def test_tiny_run_trains_every_loss_row_names_its_losses_cvrl(tmp_path):
 def test_a_non_finite_loss_stops_the_run_naming_the_loss(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(c2rl, "dscl_loss", lambda logits, bins: logits.sum() * float("nan"))
     argv = ["--preset", "tiny", "--logdir", str(tmp_path / "nan"), "--threads", "2"]
-    assert c2rl.main(argv) != 0
+    assert c2rl.main(argv) == 3  # the documented exit status of a non-finite loss
     err = capsys.readouterr().err
     assert "error: loss_dscl" in err and "nan at update 1 " in err  # named first: the cause
 
@@ -1467,7 +1530,9 @@ def test_experiments_plot_groups_seeds_into_mean_and_std(tmp_path):
                                                  for s in (0, 1000, 2000)))
     runs = [experiments.read_run(tmp_path / "s0"), experiments.read_run(tmp_path / "s1")]
     steps, mean, std = experiments.mean_std_curve(runs)
-    np.testing.assert_allclose(mean, [5, 15, 25]) and np.testing.assert_allclose(std, [5, 5, 5])
+    np.testing.assert_allclose(steps, [0, 1000, 2000])
+    np.testing.assert_allclose(mean, [5, 15, 25])
+    np.testing.assert_allclose(std, [5, 5, 5])  # the population std of (0, 10) and its shifts
     out = tmp_path / "curves.png"
     assert experiments.main(["plot", str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -1509,6 +1574,87 @@ def test_analyze_a_tiny_run_gives_finite_similarities_for_both_pair_kinds(tmp_pa
     for kind in ("positive", "negative"):
         assert r[kind]["pairs"] > 0 and math.isfinite(r[kind]["mean"]) and math.isfinite(r[kind]["std"])
     assert (tmp_path / "sim.png").exists()
+
+
+def test_natural_grayscale_float_arrays_one_channel_and_the_size_limits(tmp_path):
+    rng = np.random.default_rng(0)
+    floats = rng.random((3, 6, 1, 64, 64)).astype(np.float32)  # (V, F, C=1, H, W) in [0, 1]
+    np.save(tmp_path / "f.npy", floats)
+    videos = natural_bg.load_arrays(tmp_path / "f.npy", 64, max_videos=2, max_frames=4)
+    assert len(videos) == 2 and videos[0].shape == (4, 64, 64, 3) and videos[0].dtype == np.uint8
+    want = np.clip(floats[0, :4, 0] * 255, 0, 255).astype(np.uint8)  # x 255, one channel -> three
+    for c in range(3):
+        assert np.array_equal(videos[0][..., c], want)
+    colour = rng.integers(0, 256, (1, 2, 8, 8, 3), dtype=np.uint8)
+    gray = natural_bg.VideoSource([colour[0]], grayscale=True).videos[0]
+    lum = (colour[0] @ np.array([0.299, 0.587, 0.114])).astype(np.uint8)
+    assert all(np.array_equal(gray[..., c], lum) for c in range(3))
+    source = natural_bg.load_source(tmp_path, 64, "train", max_videos=1, max_frames=2, quiet=True)
+    assert len(source.videos) == 1 and len(source.videos[0]) == 2
+
+
+def test_natural_uses_cvrls_file_names_for_the_two_splits(tmp_path):
+    arr = lambda v: np.full((1, 2, 3, 64, 64), v, np.uint8)
+    for name, value in (("natural_train.pkl", 10), ("natural_valid.pkl", 200), ("other.npy", 99)):
+        if name.endswith(".pkl"):
+            (tmp_path / name).write_bytes(pickle.dumps(arr(value)))
+        else:
+            np.save(tmp_path / name, arr(value))
+    assert natural_bg.load_source(tmp_path, 64, "train", quiet=True).videos[0].max() == 10
+    assert natural_bg.load_source(tmp_path, 64, "test", quiet=True).videos[0].max() == 200
+
+
+def test_natural_rendered_frames_hold_the_video_pixels_behind_the_agent():
+    magenta = np.zeros((3, 64, 64, 3), np.uint8)
+    magenta[..., 0], magenta[..., 2] = 255, 255  # a colour no dm_control scene has
+    env = c2rl.DMCEnv("walker_walk", 0, 2, 100, 64, 0, True, natural_bg.VideoSource([magenta]))
+    frame = env.reset()
+    is_video = np.all(frame == magenta[0], -1)
+    mask = natural_bg.background_mask(env.env.physics, 64, 64)
+    assert np.array_equal(is_video, mask)  # video exactly where the background is
+    assert 0.3 < is_video.mean() < 0.99  # and the walker in front of it
+    plain = c2rl.DMCEnv("walker_walk", 0, 2, 100, 64, 0, True).reset()
+    assert not np.all(plain == magenta[0], -1).any()
+
+
+def test_experiments_curve_of_seeds_evaluated_at_different_steps_and_the_summary_table(tmp_path):
+    import experiments
+    rows = {0: [(0, 0.0), (1000, 10.0), (2000, 20.0), (3000, 30.0)], 1: [(0, 10.0), (1500, 40.0), (2500, 10.0)]}
+    for seed, evals in rows.items():
+        d = tmp_path / f"s{seed}"
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"task": "cartpole_swingup", "method": "c2rl", "beta": 1.5, "seed": seed}))
+        (d / "metrics.jsonl").write_text("".join(json.dumps({"env_steps": s, "eval_return": r}) + "\n" for s, r in evals))
+    runs = [experiments.read_run(tmp_path / f"s{s}") for s in (0, 1)]
+    steps, mean, std = experiments.mean_std_curve(runs)
+    np.testing.assert_allclose(steps, [0, 1000, 1500, 2000, 2500])  # up to the shorter run's end
+    seed1_at_1000 = 10 + 30 * 1000 / 1500  # linear interpolation between (0, 10) and (1500, 40)
+    np.testing.assert_allclose(mean[1], (10 + seed1_at_1000) / 2)
+    np.testing.assert_allclose(std[1], abs(10 - seed1_at_1000) / 2)
+    table = experiments.summary_table([tmp_path / "s0", tmp_path / "s1"])
+    row = [line for line in table.splitlines() if "cartpole_swingup" in line][0]
+    assert "| 2 | 2500 |" in row and "20.0 ± 10.0" in row  # final: 30 and 10
+    assert "35.0 ± 5.0" in row  # best: 30 and 40
+
+
+def test_analyze_a_run_that_never_trained_uses_the_range_of_its_episodes(tmp_path):
+    import experiments
+    cfg = tiny_cfg(tmp_path, task="cartpole_swingup", steps=300, prefill=1000)  # random actions only
+    c2rl.train(cfg, quiet=True)
+    assert not math.isfinite(c2rl.load_checkpoint(cfg.logdir)["return_range"][0])  # no batch was sampled
+    r = experiments.analyze(Path(cfg.logdir), None)
+    assert r["episodes"] >= 2 and r["bins"] > 1 and r["positive"]["pairs"] > 0
+
+
+def test_bench_counts_a_convolution_and_a_linear_layer_as_by_hand():
+    import bench_c2rl
+    conv, x = torch.nn.Conv2d(3, 8, 4, 2), torch.randn(5, 3, 64, 64)
+    out_hw = (64 - 4) // 2 + 1
+    forward = 2 * 5 * 8 * out_hw * out_hw * 3 * 4 * 4  # a multiply and an add per weight per output
+    assert bench_c2rl.count_flops(lambda: conv(x)) == forward
+    assert bench_c2rl.count_flops(lambda: conv(x).sum().backward()) == 2 * forward  # weight grad only: x needs none
+    lin, y = torch.nn.Linear(40, 30), torch.randn(7, 40, requires_grad=True)
+    assert bench_c2rl.count_flops(lambda: lin(y).sum().backward()) == 3 * 2 * 7 * 40 * 30  # forward, grad x, grad W
 
 
 def test_offline_similarity_experiment_trains_both_world_models_on_one_dataset():
