@@ -1148,6 +1148,16 @@ class RunDir:
             log.flush_tensorboard()  # events reach TensorBoard only once a checkpoint covers them
 
 
+def eta_seconds(c: Config, env_steps: int, evals_done: int, update_s: float, step_s: float) -> float:
+    """Seconds left: the updates, collection and evaluation episodes still to come, at the measured
+    seconds per update and per acting step."""
+    todo = max(0, c.steps - env_steps)
+    phases = todo // c.train_every if env_steps >= c.prefill else max(0, c.steps - c.prefill) // c.train_every
+    evals = max(0, c.steps // c.eval_every + 1 - evals_done)
+    acting = (todo + evals * c.eval_episodes * c.time_limit) / c.action_repeat
+    return phases * c.train_steps * update_s + acting * step_s
+
+
 class Progress:
     """tqdm bar over env steps whose ETA comes from measured costs: seconds per update and per
     acting step (first the startup measurement, then the run's own running averages)."""
@@ -1159,13 +1169,7 @@ class Progress:
                         bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
 
     def eta(self, env_steps: int, evals_done: int) -> float:
-        """Seconds left: updates, collection and evaluation episodes still to come."""
-        c = self.cfg
-        todo = max(0, c.steps - env_steps)
-        phases = todo // c.train_every if env_steps >= c.prefill else max(0, c.steps - c.prefill) // c.train_every
-        evals = max(0, c.steps // c.eval_every + 1 - evals_done)
-        acting = (todo + evals * c.eval_episodes * c.time_limit) / c.action_repeat
-        return phases * c.train_steps * self.update_s + acting * self.step_s
+        return eta_seconds(self.cfg, env_steps, evals_done, self.update_s, self.step_s)
 
     def measured(self, update_s: float | None = None, step_s: float | None = None):
         if update_s is not None:
@@ -1198,10 +1202,10 @@ def measure_costs(run: Run, cfg: Config, device) -> tuple[float, float]:
     return wm_s + beh_s, (time.perf_counter() - t0) / 5
 
 
-def train(cfg: Config, quiet: bool = False) -> dict:
-    """Train C2RL per cfg (resuming cfg.resume when set); returns a summary (final eval return,
-    env steps, seconds, logdir). The loop is Dreamer's: prefill with random actions, then collect an
-    episode -> train every train_every env steps -> evaluate every eval_every env steps."""
+def open_run(cfg: Config, quiet: bool):
+    """Everything before the loop: checks, the environments, the agent, the measured costs, and a
+    restored checkpoint when resuming -> (cfg with its precision, run, rundir, update_s, step_s, why
+    that precision), or None when a resumed run had already finished."""
     validate(cfg)
     device = resolve_device(cfg.device)
     precision, why_precision = resolve_precision(cfg.precision, device)
@@ -1222,8 +1226,7 @@ def train(cfg: Config, quiet: bool = False) -> dict:
     if rundir.ckpt is not None:
         run.load_state_dict(rundir.ckpt)
         if run.counters["finished"] and run.counters["env_steps"] >= cfg.steps:
-            return {"eval_return": float("nan"), "env_steps": run.counters["env_steps"],
-                    "logdir": str(rundir.path), "seconds": 0.0, "already_finished": True}
+            return None
         stored = rundir.stored_episodes(run.counters["episodes"], cfg.allow_missing_episodes)
         rundir.set_aside_after(run.counters)  # only now, with everything the resume needs in hand
         for ep in stored:
@@ -1232,16 +1235,30 @@ def train(cfg: Config, quiet: bool = False) -> dict:
     else:
         rundir.checkpoint(run, None, 0.0)  # from the first moment on, the directory resumes
     (rundir.path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
-    log = Logger(rundir.path, quiet, cfg)
+    return cfg, run, rundir, update_s, step_s, why_precision
+
+
+def train(cfg: Config, quiet: bool = False, preset_note: str = "") -> dict:
+    """Train C2RL per cfg (resuming cfg.resume when set); returns a summary (final eval return,
+    env steps, seconds, logdir). The loop is Dreamer's: prefill with random actions, then collect an
+    episode -> train every train_every env steps -> evaluate every eval_every env steps; the run
+    directory's bookkeeping is RunDir's, called at the loop's consistent points."""
+    opened = open_run(cfg, quiet)
+    if opened is None:
+        steps = load_checkpoint(Path(cfg.resume))["counters"]["env_steps"]
+        return {"eval_return": float("nan"), "env_steps": steps, "logdir": cfg.resume, "seconds": 0.0,
+                "already_finished": True}
+    cfg, run, rundir, update_s, step_s, why_precision = opened
+    device, log = run.device, Logger(rundir.path, quiet, cfg)
     agent, counters = run.agent, run.counters
 
-    progress = Progress(cfg, counters["env_steps"], update_s, step_s, quiet)
     say = (lambda *a: None) if quiet else print
-    eta = progress.eta(counters["env_steps"], counters["evals"])
-    say(f"c2rl: task {cfg.task} | method {cfg.method} | device {device} | preset {cfg.preset} | "
-        f"precision {precision} ({why_precision}) | "
+    eta = eta_seconds(cfg, counters["env_steps"], counters["evals"], update_s, step_s)
+    say(f"c2rl: task {cfg.task} | method {cfg.method} | device {device} | preset {cfg.preset}{preset_note} | "
+        f"precision {cfg.precision} ({why_precision}) | "
         f"{'resuming at ' + str(counters['env_steps']) + ' of ' if rundir.ckpt else ''}{cfg.steps} env steps | "
         f"update {update_s:.2f} s | acting step {1000 * step_s:.1f} ms | ETA {eta / 3600:.1f} h | logdir {rundir.path}")
+    progress = Progress(cfg, counters["env_steps"], update_s, step_s, quiet)  # the bar below that line
     wall0, start = counters["wall_s"], time.perf_counter()
     wall = lambda: wall0 + time.perf_counter() - start  # carried over resumes
 
@@ -1380,8 +1397,11 @@ def parse_config(argv=None) -> Config:
 
 def main(argv=None) -> int:
     cfg = parse_config(argv)
+    note = ""
+    if not cfg.resume and "preset" not in vars(build_parser().parse_args(argv)):  # auto by default
+        note = f" (auto: {auto_preset(cfg.device)[1]})"
     try:
-        summary = train(cfg)
+        summary = train(cfg, preset_note=note)
     except ValueError as e:  # bad input found while loading (videos): nothing of the run was written
         print(f"c2rl: error: {e}", file=sys.stderr)
         return 2

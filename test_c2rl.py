@@ -1025,6 +1025,25 @@ def test_preset_auto_is_paper_on_a_cuda_device_and_cpu_elsewhere(cuda, monkeypat
     assert c2rl.parse_config(["--device", "cpu"]).preset == "cpu"  # the device asked for decides
 
 
+def test_the_first_line_names_the_auto_preset_the_precision_and_why(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(c2rl, "cpu_has_bf16_units", lambda: False)
+    argv = ["--task", "cartpole_swingup", "--steps", "200", "--prefill", "200", "--time-limit", "200",
+            "--eval-episodes", "1", "--batch-size", "2", "--seq-len", "8", "--threads", "2",
+            "--logdir", str(tmp_path / "run")]
+    assert c2rl.main(argv) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert "preset cpu (auto: no CUDA device; --preset paper for the paper's sizes)" in first
+    assert "precision fp32 (the CPU has no bf16 units)" in first and "ETA" in first
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["precision"] == "fp32"  # what ran
+
+
+def test_eta_counts_the_updates_and_acting_steps_still_to_come():
+    cfg = c2rl.Config(**{**c2rl.presets("cpu", "reacher_easy"), "steps": 20_000, "prefill": 5000})
+    # 15 phases of 70 updates, 20k env steps + 5 evaluations x 5 episodes x 1000 env steps, / repeat 4
+    assert c2rl.eta_seconds(cfg, 0, 0, 0.5, 0.01) == pytest.approx(15 * 70 * 0.5 + (20_000 + 25_000) / 4 * 0.01)
+    assert c2rl.eta_seconds(cfg, 20_000, 5, 0.5, 0.01) == 0
+
+
 def test_every_field_is_documented_in_help(capsys):
     with pytest.raises(SystemExit):
         c2rl.parse_config(["--help"])
