@@ -103,16 +103,17 @@ def main():
     p.add_argument("--warmup", type=int, default=8,
                    help="untimed updates first (the heap stops growing after ~7 paper-size updates)")
     p.add_argument("--task", default="reacher_easy", help="task of the collection figures")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: one per core)")
     args = p.parse_args()
-    if args.repeats < 1 or args.warmup < 0:
-        p.error("--repeats must be >= 1 and --warmup >= 0")
+    if args.repeats < 1 or args.warmup < 0 or args.threads < 0:
+        p.error("--repeats must be >= 1, --warmup >= 0 and --threads >= 0")
     try:  # everything checked before minutes of timing
         device = c2rl.resolve_device(args.device)
         c2rl.task_parts(args.task)
     except ValueError as e:
         p.error(str(e))
     c2rl.keep_freed_memory()
-    threads = c2rl.cpu_cores()
+    threads = args.threads or c2rl.cpu_cores()
     torch.set_num_threads(threads)
     torch.manual_seed(0)
 

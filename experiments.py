@@ -71,26 +71,37 @@ def check_out(out) -> Path:
     return Path(out)
 
 
-def plot(run_dirs: list[str], out: str, title: str = "") -> Path:
+def run_groups(run_dirs: list[str], names: list[str] | None = None) -> dict:
+    """{(task, curve name): [runs]}: one curve per task and method/β, or per name when `names`
+    gives one per run directory (runs that share a name are seeds of one curve)."""
+    if names is not None and len(names) != len(run_dirs):
+        raise ValueError(f"--names gives {len(names)} names for {len(run_dirs)} run directories")
+    groups = defaultdict(list)
+    for i, d in enumerate(run_dirs):
+        run = read_run(Path(d))
+        if len(run["steps"]):
+            key = group_key(run["config"])
+            groups[(key[0], label(key)[len(key[0]) + 1:] if names is None else names[i])].append(run)
+    if not groups:
+        raise ValueError("no evaluation rows in the given run directories")
+    return dict(groups)
+
+
+def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None = None) -> Path:
+    """One panel per task, one curve per run_groups entry: mean ± std over seeds."""
     check_out(out)
+    groups = run_groups(run_dirs, names)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups = defaultdict(list)
-    for d in run_dirs:
-        run = read_run(Path(d))
-        if len(run["steps"]):
-            groups[group_key(run["config"])].append(run)
-    if not groups:
-        raise ValueError("no evaluation rows in the given run directories")
     tasks = sorted({k[0] for k in groups})
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.6), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for key in sorted((k for k in groups if k[0] == task), key=str):
             steps, mean, std = mean_std_curve(groups[key])
             n = len(groups[key])
-            line, = ax.plot(steps, mean, label=f"{label(key)[len(task) + 1:]} ({n} seed{'s' * (n > 1)})")
+            line, = ax.plot(steps, mean, label=f"{key[1]} ({n} seed{'s' * (n > 1)})")
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         ax.set_title(task)
         ax.set_xlabel("environment steps")
@@ -365,6 +376,8 @@ def main(argv=None) -> int:
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--out", default="curves.png", help="PNG to write")
     p.add_argument("--title", default="", help="figure title")
+    p.add_argument("--names", nargs="+", default=None,
+                   help="a curve name per run directory (equal names: seeds of one curve)")
     p = sub.add_parser("analyze", help="Eq. 15 similarities of a run's latent states")
     p.add_argument("run", help="run directory")
     p.add_argument("--out", default=None, help="histogram PNG (default: RUN/similarity.png)")
@@ -389,7 +402,7 @@ def main(argv=None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(passthrough)}")
     try:
         if args.command == "plot":
-            print(f"wrote {plot(args.runs, args.out, args.title)}")
+            print(f"wrote {plot(args.runs, args.out, args.title, args.names)}")
         elif args.command == "analyze":
             out = Path(args.out) if args.out else Path(args.run) / "similarity.png"
             r = analyze(Path(args.run), out, args.episodes)

@@ -1557,6 +1557,22 @@ def test_experiments_plot_groups_seeds_into_mean_and_std(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_experiments_names_group_runs_into_curves(tmp_path):
+    import experiments
+    dirs = []
+    for i, seed in enumerate((0, 1, 0)):
+        d = tmp_path / f"r{i}"
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"task": "reacher_easy", "method": "c2rl", "beta": 1.5, "seed": seed}))
+        (d / "metrics.jsonl").write_text(json.dumps({"env_steps": 0, "eval_return": float(i)}) + "\n")
+        dirs.append(str(d))
+    assert {k: len(v) for k, v in experiments.run_groups(dirs).items()} == {("reacher_easy", "c2rl β=1.5"): 3}
+    named = experiments.run_groups(dirs, ["new", "new", "old"])
+    assert {k: len(v) for k, v in named.items()} == {("reacher_easy", "new"): 2, ("reacher_easy", "old"): 1}
+    with pytest.raises(ValueError, match="3 run directories"):
+        experiments.run_groups(dirs, ["one"])
+
+
 # --- the paper's experiments (experiments.py) ---------------------------------------------------
 
 import experiments  # noqa: E402
