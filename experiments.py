@@ -43,7 +43,8 @@ def read_run(run_dir: Path) -> dict:
     evals = [json.loads(line) for line in metrics_path.read_text().splitlines() if '"eval_return"' in line]
     steps = np.array([r["env_steps"] for r in evals], float)
     returns = np.array([r["eval_return"] for r in evals], float)
-    return {"dir": run_dir, "config": config, "steps": steps, "returns": returns}
+    train_videos = np.array([r.get("eval_return_train", np.nan) for r in evals], float)
+    return {"dir": run_dir, "config": config, "steps": steps, "returns": returns, "returns_train": train_videos}
 
 
 def group_key(config: dict) -> tuple:
@@ -341,7 +342,7 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
         say(f"sweep: {name} failed; see {root / 'logs' / (name + '.log')}")
     dirs = [root / spec["name"] for spec in grid(tasks, methods, betas, seeds)
             if (root / spec["name"] / "metrics.jsonl").exists()]
-    table = summary_table(dirs)
+    table = summary_table(dirs) + "\n\n" + comparison_table(dirs)
     (root / "summary.md").write_text(table + "\n")
     say(table)
     if dirs:
@@ -349,21 +350,65 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
     return {"ran": [j[0] for j in jobs], "skipped": skipped, "failed": failed, "summary": table}
 
 
-def summary_table(run_dirs: list[Path]) -> str:
-    """Final and best evaluation return per task/method/β, mean ± std over seeds."""
+def score(returns: np.ndarray, last: int = 3) -> float:
+    """A run's score: the mean of its last `last` evaluations (one evaluation is too noisy)."""
+    return float(np.mean(returns[-last:]))
+
+
+def welch_ci(a, b, level: float = 0.95) -> tuple[float, float, float]:
+    """mean(a) - mean(b) and its Welch-t confidence interval (unequal variances; needs 2+ each)."""
+    from scipy import stats
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    diff, se = a.mean() - b.mean(), np.sqrt(va + vb)
+    if se == 0:
+        return float(diff), float(diff), float(diff)
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    half = stats.t.ppf(0.5 + level / 2, df) * se
+    return float(diff), float(diff - half), float(diff + half)
+
+
+def summary_groups(run_dirs: list[Path]) -> dict:
+    """{(task, background, method, β): [runs with at least one evaluation]}."""
     groups = defaultdict(list)
     for d in run_dirs:
         run = read_run(d)
         if len(run["returns"]):
-            groups[group_key(run["config"])].append(run)
-    lines = ["| task | method | β | seeds | env steps | final return | best return |", "|-|-|-|-|-|-|-|"]
+            task, method, beta = group_key(run["config"])
+            groups[(task, run["config"].get("background", "standard"), method, beta)].append(run)
+    return groups
+
+
+def summary_table(run_dirs: list[Path]) -> str:
+    """Per task, background, method and β over seeds (mean ± std): the score (mean of the last three
+    evaluations), the best and the final evaluation; on training videos too where they were run."""
+    groups = summary_groups(run_dirs)
+    lines = ["| task | background | method | β | seeds | env steps | score (last 3) | best | final | "
+             "score, training videos |", "|-|-|-|-|-|-|-|-|-|-|"]
+    ms = lambda x: f"{np.mean(x):.1f} ± {np.std(x):.1f}"
     for key in sorted(groups, key=str):
         runs = groups[key]
-        final = np.array([r["returns"][-1] for r in runs])
-        best = np.array([r["returns"].max() for r in runs])
+        scores = [score(r["returns"]) for r in runs]
+        train = [score(r["returns_train"]) for r in runs]
         steps = min(int(r["steps"][-1]) for r in runs)
-        lines.append(f"| {key[0]} | {key[1]} | {'-' if key[2] is None else f'{key[2]:g}'} | {len(runs)} | {steps} | "
-                     f"{final.mean():.1f} ± {final.std():.1f} | {best.mean():.1f} ± {best.std():.1f} |")
+        lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {'-' if key[3] is None else f'{key[3]:g}'} | {len(runs)} | "
+                     f"{steps} | {ms(scores)} | {ms([r['returns'].max() for r in runs])} | "
+                     f"{ms([r['returns'][-1] for r in runs])} | {ms(train) if np.all(np.isfinite(train)) else '-'} |")
+    return "\n".join(lines)
+
+
+def comparison_table(run_dirs: list[Path]) -> str:
+    """C2RL − CVRL score per task and background with its 95% Welch-t interval over seeds."""
+    groups = summary_groups(run_dirs)
+    lines = ["| task | background | seeds (C2RL, CVRL) | C2RL − CVRL score | 95% CI | reading |", "|-|-|-|-|-|-|"]
+    for task, bg in sorted({(k[0], k[1]) for k in groups}):
+        c2rl_runs = [r for k, v in groups.items() if k[:3] == (task, bg, "c2rl") for r in v]
+        cvrl_runs = [r for k, v in groups.items() if k[:3] == (task, bg, "cvrl") for r in v]
+        if len(c2rl_runs) < 2 or len(cvrl_runs) < 2:
+            continue
+        diff, low, high = welch_ci([score(r["returns"]) for r in c2rl_runs], [score(r["returns"]) for r in cvrl_runs])
+        reading = "C2RL ahead" if low > 0 else "CVRL ahead" if high < 0 else "not distinguishable"
+        lines.append(f"| {task} | {bg} | {len(c2rl_runs)}, {len(cvrl_runs)} | {diff:.1f} | [{low:.1f}, {high:.1f}] | {reading} |")
     return "\n".join(lines)
 
 

@@ -169,6 +169,10 @@ class VideoSource:
         self.t += 1
         return frame
 
+    def fork(self) -> "VideoSource":
+        """The same frames (shared, not copied) with a playback position of its own."""
+        return VideoSource(self.videos)
+
     def nbytes(self) -> int:
         return sum(v.nbytes for v in self.videos)
 

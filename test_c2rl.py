@@ -1222,10 +1222,18 @@ def test_cli_bad_video_dir_exits_2_and_writes_no_run(tmp_path, setup):
     assert not run.exists()
 
 
-def test_tiny_natural_background_run_completes(tmp_path):
-    cfg = tiny_cfg(tmp_path, background="natural", steps=200)
-    summary = c2rl.train(cfg, quiet=True)
-    assert summary["env_steps"] >= 200 and math.isfinite(summary["eval_return"])
+def test_tiny_natural_run_evaluates_on_training_videos_too_without_changing_training(tmp_path):
+    kw = dict(background="natural", steps=400, eval_every=200, deterministic=True, threads=1)
+    plain, both = tiny_cfg(tmp_path / "a", **kw), tiny_cfg(tmp_path / "b", eval_train_videos=True, **kw)
+    summary = c2rl.train(plain, quiet=True)
+    assert summary["env_steps"] >= 400 and math.isfinite(summary["eval_return"])
+    c2rl.train(both, quiet=True)
+    rows_a, rows_b = rows_without_wall(plain.logdir), rows_without_wall(both.logdir)
+    evals = [r for r in rows_b if "eval_return" in r]
+    assert len(evals) == 3 and all(math.isfinite(r["eval_return_train"]) for r in evals)
+    # the extra evaluation has its own environment and playback: training is exactly the same
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "eval_return_train"} for r in rows]
+    assert strip(rows_b) == rows_a
 
 
 # --- runs that survive: checkpoints, resume, determinism ----------------------------------------
@@ -1668,8 +1676,31 @@ def test_experiments_curve_of_seeds_evaluated_at_different_steps_and_the_summary
     np.testing.assert_allclose(std[1], abs(10 - seed1_at_1000) / 2)
     table = experiments.summary_table([tmp_path / "s0", tmp_path / "s1"])
     row = [line for line in table.splitlines() if "cartpole_swingup" in line][0]
-    assert "| 2 | 2500 |" in row and "20.0 ± 10.0" in row  # final: 30 and 10
-    assert "35.0 ± 5.0" in row  # best: 30 and 40
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[4:6] == ["2", "2500"]
+    assert cells[6] == "20.0 ± 0.0"  # score, the mean of the last three: (10+20+30)/3 and (10+40+10)/3
+    assert cells[7] == "35.0 ± 5.0"  # best: 30 and 40
+    assert cells[8] == "20.0 ± 10.0"  # final: 30 and 10
+
+
+def test_experiments_welch_interval_and_the_comparison_reading(tmp_path):
+    import experiments
+    from scipy import stats
+    a, b = [10.0, 12.0, 14.0], [1.0, 2.0, 6.0]
+    diff, low, high = experiments.welch_ci(a, b)
+    t = stats.ttest_ind(a, b, equal_var=False)  # the same test, from its own implementation
+    assert diff == pytest.approx(9.0)
+    ci = t.confidence_interval(0.95)
+    assert (low, high) == pytest.approx((ci.low, ci.high))
+    for method, values in (("c2rl", a), ("cvrl", b)):
+        for seed, v in enumerate(values):
+            d = tmp_path / f"{method}{seed}"
+            d.mkdir()
+            (d / "config.json").write_text(json.dumps({"task": "reacher_easy", "method": method, "beta": 1.5,
+                                                       "seed": seed, "background": "natural"}))
+            (d / "metrics.jsonl").write_text("".join(json.dumps({"env_steps": s, "eval_return": v}) + "\n" for s in (0, 1, 2)))
+    table = experiments.comparison_table(sorted(tmp_path.iterdir()))
+    assert "| reacher_easy | natural | 3, 3 | 9.0 |" in table and ("C2RL ahead" if low > 0 else "not distinguishable") in table
 
 
 def test_analyze_a_run_that_never_trained_uses_the_range_of_its_episodes(tmp_path):
@@ -1722,7 +1753,8 @@ def test_sweep_of_two_tiny_runs_locally_then_skips_them(tmp_path):
     for name in names:
         assert experiments.run_status(tmp_path / name) == "finished"
     summary = (tmp_path / "summary.md").read_text()
-    assert "| cartpole_swingup | c2rl | 1.5 | 1 | 200 |" in summary and "| cartpole_swingup | cvrl | - | 1 | 200 |" in summary
+    assert "| cartpole_swingup | standard | c2rl | 1.5 | 1 | 200 |" in summary
+    assert "| cartpole_swingup | standard | cvrl | - | 1 | 200 |" in summary
     assert (tmp_path / "curves.png").exists()
     r = experiments.sweep(["cartpole_swingup"], ["c2rl", "cvrl"], [1.5], [0], tmp_path, ["--preset", "tiny"], quiet=True)
     assert r["ran"] == [] and sorted(r["skipped"]) == sorted(names)
