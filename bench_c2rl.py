@@ -42,6 +42,27 @@ def acting_ms(cfg: c2rl.Config, device, repeats: int, steps: int = 50) -> float:
     return 1000 * median_time(episode, repeats, device) / steps
 
 
+def profile_update(preset: str, precision: str, device, warmup: int, rows: int = 12) -> str:
+    """torch.profiler's table of one update's operators by self time, after `warmup` updates."""
+    from torch.profiler import ProfilerActivity, profile
+    cfg = c2rl.Config(**{**c2rl.presets(preset, "reacher_easy"), "preset": preset, "precision": precision})
+    agent = c2rl.Agent(cfg, 2).to(device)
+    opts = c2rl.make_optimizers(agent, cfg)
+    batch = c2rl.synthetic_batch(cfg, 2, device)
+
+    def update():
+        _, post = c2rl.update_world_model(agent, opts, batch, cfg)
+        c2rl.update_behaviour(agent, opts, post, cfg)
+        c2rl.sync(device)
+    for _ in range(warmup):
+        update()
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=activities) as prof:
+        update()
+    key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    return prof.key_averages().table(sort_by=key, row_limit=rows)
+
+
 def count_flops(fn) -> int:
     """FLOPs of fn() in matmuls and convolutions (2 per multiply-add), forward and backward."""
     with FlopCounterMode(display=False) as counter:
@@ -104,6 +125,8 @@ def main():
                    help="untimed updates first (the heap stops growing after ~7 paper-size updates)")
     p.add_argument("--task", default="reacher_easy", help="task of the collection figures")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: one per core)")
+    p.add_argument("--profile", default=None, metavar="PRESET:PRECISION",
+                   help="only print the per-operator profile of one update, e.g. paper:bf16")
     args = p.parse_args()
     if args.repeats < 1 or args.warmup < 0 or args.threads < 0:
         p.error("--repeats must be >= 1, --warmup >= 0 and --threads >= 0")
@@ -117,6 +140,12 @@ def main():
     torch.set_num_threads(threads)
     torch.manual_seed(0)
 
+    if args.profile:
+        preset, _, precision = args.profile.partition(":")
+        if preset not in ("paper", "cpu") or precision not in ("fp32", "bf16"):
+            p.error(f"--profile must be paper|cpu:fp32|bf16, not {args.profile!r}")
+        print(profile_update(preset, precision, device, args.warmup))
+        return
     r = {"machine": f"{platform.processor() or platform.machine()}, {threads} CPU threads"
                     + (f", {torch.cuda.get_device_name()}" if device.type == "cuda" else ""),
          "device": str(device)}
