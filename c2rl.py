@@ -1237,7 +1237,11 @@ def open_run(cfg: Config, quiet: bool):
     update_s, step_s = measure_costs(run, cfg, device)
     rundir.prepare()
     if rundir.ckpt is not None:
-        run.load_state_dict(rundir.ckpt)
+        try:
+            run.load_state_dict(rundir.ckpt)
+        except (RuntimeError, KeyError, ValueError) as e:
+            raise ValueError(f"--resume {rundir.path}: the checkpoint does not fit this version's model "
+                             f"({str(e).splitlines()[0][:120]})") from None
         if run.counters["finished"] and run.counters["env_steps"] >= cfg.steps:
             return None
         stored = rundir.stored_episodes(run.counters["episodes"], cfg.allow_missing_episodes)

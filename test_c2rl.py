@@ -1468,6 +1468,16 @@ def test_run_checkpoint_from_another_version_exits_2(interrupted_run, capsys):
     assert dir_snapshot(interrupted_run) == before
 
 
+def test_run_checkpoint_of_another_model_exits_2_before_changing_anything(interrupted_run, capsys):
+    path = interrupted_run / "checkpoints" / "latest.pt"
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["agent"] = {k: (v[:1] if k.endswith("f1.k.0.weight") else v) for k, v in ckpt["agent"].items()}
+    torch.save(ckpt, path)
+    before = dir_snapshot(interrupted_run)
+    main_fails(["--resume", interrupted_run], capsys, "does not fit this version's model")
+    assert dir_snapshot(interrupted_run) == before
+
+
 def test_run_resume_refuses_another_logdir_and_names_what_may_change(interrupted_run, tmp_path, capsys):
     main_fails(["--resume", interrupted_run, "--logdir", tmp_path / "elsewhere"], capsys, "drop --logdir")
     assert not (tmp_path / "elsewhere").exists()
