@@ -42,10 +42,8 @@ def acting_ms(cfg: c2rl.Config, device, repeats: int, steps: int = 50) -> float:
     return 1000 * median_time(episode, repeats, device) / steps
 
 
-def profile_update(preset: str, precision: str, device, warmup: int, rows: int = 12) -> str:
-    """torch.profiler's table of one update's operators by self time, after `warmup` updates."""
-    from torch.profiler import ProfilerActivity, profile
-    cfg = c2rl.Config(**{**c2rl.presets(preset, "reacher_easy"), "preset": preset, "precision": precision})
+def update_fn(cfg: c2rl.Config, device):
+    """A function doing one world-model + behaviour update of a fresh agent on a synthetic batch."""
     agent = c2rl.Agent(cfg, 2).to(device)
     opts = c2rl.make_optimizers(agent, cfg)
     batch = c2rl.synthetic_batch(cfg, 2, device)
@@ -54,6 +52,14 @@ def profile_update(preset: str, precision: str, device, warmup: int, rows: int =
         _, post = c2rl.update_world_model(agent, opts, batch, cfg)
         c2rl.update_behaviour(agent, opts, post, cfg)
         c2rl.sync(device)
+    return update
+
+
+def profile_update(preset: str, precision: str, device, warmup: int, rows: int = 12) -> str:
+    """torch.profiler's table of one update's operators by self time, after `warmup` updates."""
+    from torch.profiler import ProfilerActivity, profile
+    update = update_fn(c2rl.Config(**{**c2rl.presets(preset, "reacher_easy"), "preset": preset,
+                                      "precision": precision}), device)
     for _ in range(warmup):
         update()
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
@@ -72,14 +78,7 @@ def count_flops(fn) -> int:
 
 def update_flops(cfg: c2rl.Config, device) -> float:
     """FLOPs of one world-model + behaviour update (matmuls and convolutions, forward and backward)."""
-    agent = c2rl.Agent(cfg, 2).to(device)
-    opts = c2rl.make_optimizers(agent, cfg)
-    batch = c2rl.synthetic_batch(cfg, 2, device)
-
-    def update():
-        _, post = c2rl.update_world_model(agent, opts, batch, cfg)
-        c2rl.update_behaviour(agent, opts, post, cfg)
-    return float(count_flops(update))
+    return float(count_flops(update_fn(cfg, device)))
 
 
 def matmul_rate(device, dtype=torch.float32, n: int = 2048, repeats: int = 5) -> float:
