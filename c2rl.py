@@ -135,7 +135,7 @@ class Config:
     train_every: int = arg(1000, "environment steps between training phases")
     train_steps: int = arg(100, "updates per training phase")
     # evaluation
-    eval_every: int = arg(10_000, "environment steps between evaluations (mean action)")
+    eval_every: int = arg(10_000, "environment steps between evaluations (the evaluation action tanh(μ))")
     eval_episodes: int = arg(1, "episodes per evaluation")
     video_every: int = arg(5, "write an mp4 of the first episode of every k-th evaluation (0: never)")
     resume: str = arg("", "continue the run in this directory from its checkpoints/latest.pt")

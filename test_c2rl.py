@@ -1313,8 +1313,13 @@ def test_run_sigterm_writes_a_checkpoint_and_the_run_resumes(tmp_path):
     proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--steps", "3000",
                              "--threads", "1", "--logdir", str(run)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
+    def checkpointed_steps():  # the checkpoint is replaced atomically, so it can be read meanwhile
+        try:
+            return c2rl.load_checkpoint(run)["counters"]["env_steps"]
+        except ValueError:
+            return 0
     deadline = time.time() + 120
-    while time.time() < deadline and not ((run / "metrics.jsonl").exists() and
+    while time.time() < deadline and not ((run / "metrics.jsonl").exists() and checkpointed_steps() > 0 and
                                           any("loss_sscl" in r for r in read_metrics(run))):
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
