@@ -1218,7 +1218,7 @@ def measure_costs(run: Run, cfg: Config, device) -> tuple[float, float]:
 def open_run(cfg: Config, quiet: bool):
     """Everything before the loop: checks, the environments, the agent, the measured costs, and a
     restored checkpoint when resuming -> (cfg with its precision, run, rundir, update_s, step_s, why
-    that precision), or None when a resumed run had already finished."""
+    that precision); a resumed run that had already finished keeps counters["finished"] set."""
     validate(cfg)
     device = resolve_device(cfg.device)
     precision, why_precision = resolve_precision(cfg.precision, device)
@@ -1243,7 +1243,7 @@ def open_run(cfg: Config, quiet: bool):
             raise ValueError(f"--resume {rundir.path}: the checkpoint does not fit this version's model "
                              f"({str(e).splitlines()[0][:120]})") from None
         if run.counters["finished"] and run.counters["env_steps"] >= cfg.steps:
-            return None
+            return cfg, run, rundir, update_s, step_s, why_precision  # nothing to do, nothing changed
         stored = rundir.stored_episodes(run.counters["episodes"], cfg.allow_missing_episodes)
         rundir.set_aside_after(run.counters)  # only now, with everything the resume needs in hand
         for ep in stored:
@@ -1260,12 +1260,10 @@ def train(cfg: Config, quiet: bool = False, preset_note: str = "") -> dict:
     env steps, seconds, logdir). The loop is Dreamer's: prefill with random actions, then collect an
     episode -> train every train_every env steps -> evaluate every eval_every env steps; the run
     directory's bookkeeping is RunDir's, called at the loop's consistent points."""
-    opened = open_run(cfg, quiet)
-    if opened is None:
-        steps = load_checkpoint(Path(cfg.resume))["counters"]["env_steps"]
-        return {"eval_return": float("nan"), "env_steps": steps, "logdir": cfg.resume, "seconds": 0.0,
-                "already_finished": True}
-    cfg, run, rundir, update_s, step_s, why_precision = opened
+    cfg, run, rundir, update_s, step_s, why_precision = open_run(cfg, quiet)
+    if run.counters["finished"]:
+        return {"eval_return": float("nan"), "env_steps": run.counters["env_steps"], "logdir": str(rundir.path),
+                "seconds": 0.0, "already_finished": True}
     device, log = run.device, Logger(rundir.path, quiet, cfg)
     agent, counters = run.agent, run.counters
 
