@@ -52,7 +52,9 @@ import json
 import logging
 import math
 import os
+import platform
 import signal
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -475,8 +477,14 @@ class Actor(nn.Module):
         return 5 * torch.tanh(mean / 5), F.softplus(std + self.raw_init_std) + 1e-4
 
     def sample(self, feat):
+        return self.draw(feat)["action"]
+
+    def draw(self, feat) -> dict:
+        """A sample a = tanh(μ + σ ε), ε ~ N(0, I), with what it was drawn from: action, mean,
+        std, noise, each [..., A]."""
         mean, std = self(feat)
-        return torch.tanh(mean + std * torch.randn_like(std))
+        noise = torch.randn_like(std)
+        return {"action": torch.tanh(mean + std * noise), "mean": mean, "std": std, "noise": noise}
 
     def mode(self, feat):
         """The evaluation action tanh(μ): the squashed mode of the Gaussian, deterministic and free;
@@ -484,19 +492,46 @@ class Actor(nn.Module):
         return torch.tanh(self(feat)[0])
 
 
-def imagine(wm: WorldModel, actor: Actor, deter, stoch, horizon: int, first_action=None) -> torch.Tensor:
-    """Roll the prior forward from start states [N, ...] with actor samples -> features [H+1, N, F].
+def imagine(wm: WorldModel, actor: Actor, deter, stoch, horizon: int, first_action=None):
+    """Roll the prior forward from start states [N, ...] with actor samples -> (features [H+1, N, F],
+    the actor's draws: Actor.draw's dict stacked over the sampled steps, each [H', N, A]).
 
     The actor sees stop_gradient(z), as in Dreamer's and CVRL's _imagine_ahead: its gradient flows
     through the dynamics and the rewards, not back through the inputs of later actions.
-    first_action [N, A], when given, replaces the actor's first action (the acting step's plan)."""
-    feats = [torch.cat([stoch, deter], -1)]
+    first_action [N, A], when given, replaces the actor's first action (the acting step's plan), so
+    H' = H - 1 then, H' = H otherwise."""
+    feats, draws = [torch.cat([stoch, deter], -1)], []
     for t in range(horizon):
-        # detach: the actor's input is a stop-gradient (Dreamer, CVRL)
-        action = first_action if t == 0 and first_action is not None else actor.sample(feats[-1].detach())
+        if t == 0 and first_action is not None:
+            action = first_action
+        else:
+            draws.append(actor.draw(feats[-1].detach()))  # detach: a stop-gradient input (Dreamer, CVRL)
+            action = draws[-1]["action"]
         deter, stoch = wm.rssm.img_step(deter, stoch, action)
         feats.append(torch.cat([stoch, deter], -1))
-    return torch.stack(feats)  # [H+1, N, F]
+    draws = {k: torch.stack([d[k] for d in draws]) for k in draws[0]} if draws else {}
+    return torch.stack(feats), draws  # [H+1, N, F], {k: [H', N, A]}
+
+
+@torch.no_grad()
+def actor_diagnostics(draws: dict) -> dict:
+    """Signs of a collapsed actor from imagined draws (Actor.draw's dict, [..., A]) -> 0-d tensors:
+
+        actor_std        mean σ
+        actor_entropy    mean of -log π(a | z) over the draws: a one-sample Monte-Carlo estimate of
+                         the tanh-Gaussian's entropy (summed over A; no closed form exists)
+        actor_abs_mode   mean |tanh μ|, 1 when the mode sits at the action box's edge
+        actor_saturated  fraction of the sampled actions with |a| > 0.99
+
+    log π(a | z) = log N(u; μ, σ) - Σ log(1 - tanh(u)²) at u = μ + σ ε, with the Jacobian term as
+    2 (log 2 - u - softplus(-2u)), finite where tanh(u) rounds to ±1."""
+    mean, std, noise = draws["mean"], draws["std"], draws["noise"]
+    u = mean + std * noise
+    log_gauss = (-0.5 * noise ** 2 - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
+    log_jacobian = (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+    return {"actor_std": std.mean(), "actor_entropy": (log_jacobian - log_gauss).mean(),
+            "actor_abs_mode": torch.tanh(mean).abs().mean(),
+            "actor_saturated": (draws["action"].abs() > 0.99).to(std.dtype).mean()}
 
 
 def imagined_returns(wm: WorldModel, value: nn.Module, feat: torch.Tensor, cfg: Config):
@@ -512,17 +547,20 @@ def imagined_returns(wm: WorldModel, value: nn.Module, feat: torch.Tensor, cfg: 
 def behaviour_loss(wm: WorldModel, actor: Actor, value: nn.Module, post: dict, cfg: Config):
     """Eq. 12-14 on imagined trajectories from every posterior state: the actor maximises the
     γ^τ-weighted λ-returns through the dynamics (Eq. 13), the value regresses them as stop-gradient
-    targets (Eq. 14)."""
+    targets (Eq. 14) -> (actor loss, value loss, diagnostics: actor_diagnostics and the means of the
+    imagined λ-return and of the value's prediction v(s_τ), τ < H, as 0-d tensors)."""
     # detach: imagination starts from the posterior but behaviour learning does not train the model
     deter = post["deter"].detach().reshape(-1, cfg.deter_size)  # [N, deter]
     stoch = post["stoch"].detach().reshape(-1, cfg.stoch_size)  # [N, stoch]
-    feat = imagine(wm, actor, deter, stoch, cfg.horizon)  # [H+1, N, F]
+    feat, draws = imagine(wm, actor, deter, stoch, cfg.horizon)  # [H+1, N, F], {k: [H, N, A]}
     returns, v = imagined_returns(wm, value, feat, cfg)  # [H, N], [H+1, N]
     weight = cfg.discount ** torch.arange(cfg.horizon, device=v.device, dtype=v.dtype)[:, None]  # [H, 1]
     actor_loss = -(weight * returns).mean()  # Eq. 13
     # detach: the value regresses fixed targets (Eq. 14), it must not move them
     value_loss = (weight * 0.5 * (v[:-1] - returns.detach()) ** 2).mean()
-    return actor_loss, value_loss
+    diagnostics = {**actor_diagnostics(draws), "imagined_return": returns.detach().mean(),
+                   "imagined_value": v[:-1].detach().mean()}
+    return actor_loss, value_loss, diagnostics
 
 
 # --- agent, optimisation ------------------------------------------------------------------------
@@ -586,7 +624,7 @@ def plan_action(agent: Agent, deter, stoch, action, cfg: Config) -> torch.Tensor
     Clamped to the action box [-1, 1], which CVRL leaves to the environment."""
     with torch.enable_grad():
         action = action.detach().requires_grad_()
-        feat = imagine(agent.wm, agent.actor, deter, stoch, cfg.horizon, first_action=action)  # [H+1, N, F]
+        feat, _ = imagine(agent.wm, agent.actor, deter, stoch, cfg.horizon, first_action=action)  # [H+1, N, F]
         returns, _ = imagined_returns(agent.wm, agent.value, feat, cfg)  # [H, N]
         grad, = torch.autograd.grad(returns[0].sum(), action)  # each row's return depends on its own action
     return (action + cfg.plan_lr * grad).clamp(-1, 1).detach()
@@ -647,18 +685,19 @@ def update_world_model(agent: Agent, opts: dict, batch: dict, cfg: Config):
 
 
 def update_behaviour(agent: Agent, opts: dict, post: dict, cfg: Config) -> dict:
-    """One Adam step each for the actor (Eq. 13) and the value (Eq. 14).
+    """One Adam step each for the actor (Eq. 13) and the value (Eq. 14); returns their losses and
+    behaviour_loss's diagnostics as 0-d tensors.
 
     autograd.grad with only the actor's (then the value's) parameters as inputs computes no
     weight gradients for the world model or the value, so the actor loss leaves them untouched."""
     with autocast(cfg, post["deter"].device.type):
-        actor_loss, value_loss = behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
+        actor_loss, value_loss, diagnostics = behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
     actor_params, value_params = list(agent.actor.parameters()), list(agent.value.parameters())
     actor_grads = torch.autograd.grad(actor_loss, actor_params, retain_graph=True)
     value_grads = torch.autograd.grad(value_loss, value_params)
     _step(opts["actor"], actor_params, actor_grads, cfg.grad_clip)
     _step(opts["value"], value_params, value_grads, cfg.grad_clip)
-    return {"loss_actor": actor_loss.detach(), "loss_value": value_loss.detach()}
+    return {"loss_actor": actor_loss.detach(), "loss_value": value_loss.detach(), **diagnostics}
 
 
 def to_device(sample: dict, device) -> dict:
@@ -935,6 +974,13 @@ def run_episode(env: DMCEnv, agent: Agent, device, explore: bool, noise: float, 
             "reward": np.asarray(ep["reward"], np.float32)}
 
 
+def action_stats(actions: np.ndarray) -> dict:
+    """An episode's actions [L, A] -> their mean and std over every step and dimension, and the
+    fraction at the action box's edge (|a| > 0.99): a constant ±1 action is a collapsed actor."""
+    return {"action_mean": float(actions.mean()), "action_std": float(actions.std()),
+            "action_saturated": float((np.abs(actions) > 0.99).mean())}
+
+
 def synthetic_batch(cfg: Config, action_dim: int, device) -> dict:
     T, B, S = cfg.seq_len, cfg.batch_size, cfg.image_size
     return {"obs": torch.randint(0, 256, (T, B, S, S, 3), dtype=torch.uint8, device=device),
@@ -1083,7 +1129,8 @@ class Run:
 
 
 class RunDir:
-    """A run directory: config.json, metrics.jsonl, episodes/, checkpoints/latest.pt, videos/.
+    """A run directory: config.json, run.json (provenance), metrics.jsonl, episodes/,
+    checkpoints/latest.pt, videos/.
 
     A checkpoint is written only where the run is consistent (the top of the training loop: after
     an episode and its training phase, or an evaluation), so any stop — SIGKILL, SIGINT, SIGTERM —
@@ -1159,6 +1206,42 @@ class RunDir:
                              f"the last one is intact") from None
         if log is not None:
             log.flush_tensorboard()  # events reach TensorBoard only once a checkpoint covers them
+
+
+def provenance(device: torch.device, precision: str) -> dict:
+    """What produced a run: the code's git commit and whether its tracked files had local changes
+    (None outside a git checkout), torch, Python, the CPU model and the flags that decide bf16
+    (AMX, AVX-512 BF16) and fp32 speed (AVX-512F, AVX2), torch's thread count, the precision."""
+    here = Path(__file__).resolve().parent
+
+    def git(*args):
+        try:
+            out = subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+    commit = git("rev-parse", "HEAD")
+    changes = git("status", "--porcelain", "--untracked-files=no") if commit else None
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        cpuinfo = ""
+    model = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")),
+                 platform.processor() or platform.machine())
+    flags = set(next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines() if line.startswith("flags")), []))
+    return {"commit": commit, "local_changes": None if changes is None else bool(changes),
+            "torch": torch.__version__, "python": platform.python_version(), "cpu": model,
+            "cpu_flags": {f: f in flags for f in ("amx_bf16", "avx512_bf16", "avx512f", "avx2")},
+            "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+            "device": str(device), "threads": torch.get_num_threads(), "precision": precision}
+
+
+def record_provenance(path: Path, env_steps: int, run_info: dict):
+    """run.json: one entry per start or resume of the run ({"env_steps": where it began, "started":
+    UTC time, **provenance}), so a run continued on another machine or commit says so."""
+    runs = json.loads(path.read_text())["runs"] if path.exists() else []
+    entry = {"env_steps": env_steps, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **run_info}
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps({"runs": runs + [entry]}, indent=1)))
 
 
 def eta_seconds(c: Config, env_steps: int, evals_done: int, update_s: float, step_s: float) -> float:
@@ -1252,6 +1335,7 @@ def open_run(cfg: Config, quiet: bool):
     else:
         rundir.checkpoint(run, None, 0.0)  # from the first moment on, the directory resumes
     (rundir.path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
+    record_provenance(rundir.path / "run.json", run.counters["env_steps"], provenance(device, precision))
     return cfg, run, rundir, update_s, step_s, why_precision
 
 
@@ -1303,7 +1387,8 @@ def train(cfg: Config, quiet: bool = False, preset_note: str = "") -> dict:
         run.replay.add(ep)
         counters["episodes"] += 1
         counters["env_steps"] += (len(ep["reward"]) - 1) * cfg.action_repeat
-        log.write({"env_steps": counters["env_steps"], "train_return": float(ep["reward"].sum())})
+        log.write({"env_steps": counters["env_steps"], "train_return": float(ep["reward"].sum()),
+                   **action_stats(ep["action"][1:])})
         return ep
 
     def train_phase(updates: int):

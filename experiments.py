@@ -1,7 +1,8 @@
 """The paper's experiments as commands, around c2rl.py (which this file imports and never re-implements).
 
-    python experiments.py plot RUN_DIR... [--out curves.png]
-        evaluation return vs env steps, mean ± std over seeds, one line per task/method/β (Fig. 3-5)
+    python experiments.py plot RUN_DIR... [--out curves.png] [--metric NAME...]
+        evaluation return (or any logged column) vs env steps, mean ± std over seeds, one line
+        per task/method/β (Fig. 3-5)
     python experiments.py analyze RUN_DIR
         Eq. 15: cosine similarity of posterior latent states for DSCL positive pairs (same
         discretized limited return, different episodes) and negative pairs (Fig. 5a); table + PNG
@@ -33,18 +34,23 @@ HERE = Path(__file__).resolve().parent
 
 # --- reading run directories --------------------------------------------------------------------
 
-def read_run(run_dir: Path) -> dict:
-    """config and evaluation curve of one run directory."""
+def read_run(run_dir: Path, metrics=()) -> dict:
+    """config and evaluation curve of one run directory, and under "curves" {name: (env steps,
+    values)} for eval_return and each of `metrics` (any logged column: the rows that carry it)."""
     run_dir = Path(run_dir)
     config_path, metrics_path = run_dir / "config.json", run_dir / "metrics.jsonl"
     if not config_path.exists() or not metrics_path.exists():
         raise ValueError(f"{run_dir} is not a c2rl run directory (no config.json / metrics.jsonl)")
     config = json.loads(config_path.read_text())
-    evals = [json.loads(line) for line in metrics_path.read_text().splitlines() if '"eval_return"' in line]
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines()]
+    evals = [r for r in rows if "eval_return" in r]
     steps = np.array([r["env_steps"] for r in evals], float)
     returns = np.array([r["eval_return"] for r in evals], float)
     train_videos = np.array([r.get("eval_return_train", np.nan) for r in evals], float)
-    return {"dir": run_dir, "config": config, "steps": steps, "returns": returns, "returns_train": train_videos}
+    curves = {name: (np.array([r["env_steps"] for r in rows if name in r], float),
+                     np.array([r[name] for r in rows if name in r], float)) for name in ("eval_return", *metrics)}
+    return {"dir": run_dir, "config": config, "steps": steps, "returns": returns, "returns_train": train_videos,
+            "curves": curves}
 
 
 def group_key(config: dict) -> tuple:
@@ -56,11 +62,12 @@ def label(key: tuple) -> str:
     return f"{task} {method}" + (f" β={beta:g}" if beta is not None else "")
 
 
-def mean_std_curve(runs: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def mean_std_curve(runs: list[dict], metric: str = "eval_return") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Seeds evaluated at different steps are interpolated onto the steps all of them cover."""
-    end = min(r["steps"].max() for r in runs)
-    grid = np.unique(np.concatenate([r["steps"][r["steps"] <= end] for r in runs]))
-    values = np.stack([np.interp(grid, r["steps"], r["returns"]) for r in runs])  # [seeds, points]
+    curves = [r["curves"][metric] for r in runs]
+    end = min(steps.max() for steps, _ in curves)
+    grid = np.unique(np.concatenate([steps[steps <= end] for steps, _ in curves]))
+    values = np.stack([np.interp(grid, steps, v) for steps, v in curves])  # [seeds, points]
     return grid, values.mean(0), values.std(0)
 
 
@@ -72,26 +79,29 @@ def check_out(out) -> Path:
     return Path(out)
 
 
-def run_groups(run_dirs: list[str], names: list[str] | None = None) -> dict:
+def run_groups(run_dirs: list[str], names: list[str] | None = None, metrics=("eval_return",)) -> dict:
     """{(task, curve name): [runs]}: one curve per task and method/β, or per name when `names`
-    gives one per run directory (runs that share a name are seeds of one curve)."""
+    gives one per run directory (runs that share a name are seeds of one curve); a run joins when
+    it has a row of one of `metrics`."""
     if names is not None and len(names) != len(run_dirs):
         raise ValueError(f"--names gives {len(names)} names for {len(run_dirs)} run directories")
     groups = defaultdict(list)
     for i, d in enumerate(run_dirs):
-        run = read_run(Path(d))
-        if len(run["steps"]):
+        run = read_run(Path(d), metrics)
+        if any(len(run["curves"][m][0]) for m in metrics):
             key = group_key(run["config"])
             groups[(key[0], label(key)[len(key[0]) + 1:] if names is None else names[i])].append(run)
     if not groups:
-        raise ValueError("no evaluation rows in the given run directories")
+        raise ValueError(f"no rows of {', '.join(metrics)} in the given run directories")
     return dict(groups)
 
 
-def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None = None) -> Path:
-    """One panel per task, one curve per run_groups entry: mean ± std over seeds."""
+def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None = None,
+         metrics=("eval_return",)) -> Path:
+    """One panel per task, one curve per run_groups entry and metric (a line style each): mean ±
+    std over seeds."""
     check_out(out)
-    groups = run_groups(run_dirs, names)
+    groups = run_groups(run_dirs, names, metrics)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -100,13 +110,19 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.6), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for key in sorted((k for k in groups if k[0] == task), key=str):
-            steps, mean, std = mean_std_curve(groups[key])
-            n = len(groups[key])
-            line, = ax.plot(steps, mean, label=f"{key[1]} ({n} seed{'s' * (n > 1)})")
-            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+            color = None
+            for metric, style in zip(metrics, ("-", "--", ":", "-.") * len(metrics)):
+                runs = [r for r in groups[key] if len(r["curves"][metric][0])]
+                if not runs:
+                    continue
+                steps, mean, std = mean_std_curve(runs, metric)
+                n, what = len(runs), f" {metric}" if len(metrics) > 1 else ""
+                line, = ax.plot(steps, mean, style, color=color, label=f"{key[1]}{what} ({n} seed{'s' * (n > 1)})")
+                color = line.get_color()
+                ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2)
         ax.set_title(task)
         ax.set_xlabel("environment steps")
-        ax.set_ylabel("evaluation return")
+        ax.set_ylabel("evaluation return" if metrics == ("eval_return",) else ", ".join(metrics))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     if title:
@@ -260,8 +276,10 @@ def similarity_table(results: dict) -> str:
 
 # --- sweeps -------------------------------------------------------------------------------------
 
-def grid(tasks, methods, betas, seeds) -> list[dict]:
-    """One spec per run; CVRL has no DSCL, so β does not multiply its runs."""
+def grid(tasks, methods, betas, seeds, seed_first: bool = False) -> list[dict]:
+    """One spec per run; CVRL has no DSCL, so β does not multiply its runs. seed_first orders the
+    runs seed by seed (every method of seed 0, then of seed 1, ...), so that runs side by side
+    under --parallel are the methods of one seed and their wall times compare."""
     specs = []
     for task in tasks:
         for method in methods:
@@ -269,8 +287,9 @@ def grid(tasks, methods, betas, seeds) -> list[dict]:
                 for seed in seeds:
                     name = f"{task}__{method}" + (f"__beta{beta:g}" if beta is not None else "") + f"__seed{seed}"
                     args = ["--task", task, "--method", method, "--seed", str(seed)]
-                    specs.append({"name": name, "args": args + (["--beta", str(beta)] if beta is not None else [])})
-    return specs
+                    specs.append({"name": name, "seed": seed,
+                                  "args": args + (["--beta", str(beta)] if beta is not None else [])})
+    return sorted(specs, key=lambda spec: seeds.index(spec["seed"])) if seed_first else specs
 
 
 def run_status(run_dir: Path) -> str:
@@ -309,14 +328,14 @@ def check_grid(tasks, methods, betas, seeds, passthrough: list[str]):
 
 
 def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], parallel: int = 1,
-          ray_address: str | None = None, quiet: bool = False) -> dict:
+          ray_address: str | None = None, quiet: bool = False, seed_first: bool = False) -> dict:
     check_grid(tasks, methods, betas, seeds, passthrough)
     root.mkdir(parents=True, exist_ok=True)
     (root / "logs").mkdir(exist_ok=True)
     if "--threads" not in passthrough:  # share the cores between concurrent runs
         passthrough = [*passthrough, "--threads", str(max(1, c2rl.cpu_cores() // max(1, parallel)))]
     jobs, skipped = [], []
-    for spec in grid(tasks, methods, betas, seeds):
+    for spec in grid(tasks, methods, betas, seeds, seed_first):
         cmd, status = command(spec, root, passthrough)
         if status == "finished":
             skipped.append(spec["name"])
@@ -346,7 +365,8 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
     (root / "summary.md").write_text(table + "\n")
     say(table)
     if dirs:
-        plot([str(d) for d in dirs], str(root / "curves.png"))
+        shown = ("eval_return", "eval_return_train") if "--eval-train-videos" in passthrough else ("eval_return",)
+        plot([str(d) for d in dirs], str(root / "curves.png"), metrics=shown)
     return {"ran": [j[0] for j in jobs], "skipped": skipped, "failed": failed, "summary": table}
 
 
@@ -423,6 +443,9 @@ def main(argv=None) -> int:
     p.add_argument("--title", default="", help="figure title")
     p.add_argument("--names", nargs="+", default=None,
                    help="a curve name per run directory (equal names: seeds of one curve)")
+    p.add_argument("--metric", nargs="+", default=["eval_return"], metavar="NAME",
+                   help="logged columns to draw, a line style each (e.g. actor_abs_mode actor_std; "
+                        "eval_return eval_return_train)")
     p = sub.add_parser("analyze", help="Eq. 15 similarities of a run's latent states")
     p.add_argument("run", help="run directory")
     p.add_argument("--out", default=None, help="histogram PNG (default: RUN/similarity.png)")
@@ -442,12 +465,14 @@ def main(argv=None) -> int:
     p.add_argument("--logdir", default="runs/sweep", help="ROOT: one run directory per run under it")
     p.add_argument("--parallel", type=int, default=1, help="local runs at a time")
     p.add_argument("--ray", default=None, metavar="ADDRESS", help="run each as a Ray task ('local' starts one)")
+    p.add_argument("--seed-first", action="store_true",
+                   help="order the runs seed by seed (all methods of one seed side by side under --parallel)")
     args, passthrough = parser.parse_known_args(argv)
     if passthrough and args.command != "sweep":
         parser.error(f"unrecognized arguments: {' '.join(passthrough)}")
     try:
         if args.command == "plot":
-            print(f"wrote {plot(args.runs, args.out, args.title, args.names)}")
+            print(f"wrote {plot(args.runs, args.out, args.title, args.names, tuple(args.metric))}")
         elif args.command == "analyze":
             out = Path(args.out) if args.out else Path(args.run) / "similarity.png"
             r = analyze(Path(args.run), out, args.episodes)
@@ -461,7 +486,7 @@ def main(argv=None) -> int:
             print(f"wrote {args.out}")
         else:
             r = sweep(args.tasks, args.methods, args.betas, args.seeds, Path(args.logdir), passthrough,
-                      args.parallel, args.ray)
+                      args.parallel, args.ray, seed_first=args.seed_first)
             return 1 if r["failed"] else 0
     except ValueError as e:
         print(f"experiments: error: {e}", file=sys.stderr)

@@ -429,7 +429,7 @@ def test_eq13_actor_gradient_flows_through_the_learned_dynamics():
     agent, cfg = small_agent()
     batch = small_batch(cfg)
     _, _, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
-    actor_loss, value_loss = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
+    actor_loss, value_loss, _ = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
     grads = torch.autograd.grad(actor_loss, list(agent.actor.parameters()), retain_graph=True)
     assert sum(g.abs().sum() for g in grads) > 0
     # Eq. 14 regresses stop-gradient targets: nothing of the value loss reaches the reward head
@@ -520,18 +520,20 @@ class RecordNoise:
 def o_behaviour(agent, h, s, draws, cfg, detach_actor_input=True):
     """Eq. 11-14 literally: H imagined steps from (h, s), one actor action and one prior sample
     per step (in the order they are drawn), rewards of τ -> τ+1, γ^τ weights, stop-gradient targets."""
-    z, draws = [torch.cat([s, h], -1)], list(draws)
+    z, draws, actor = [torch.cat([s, h], -1)], list(draws), {"mean": [], "std": [], "noise": []}
     for t in range(cfg.horizon):
         eps_a, eps_s = draws[2 * t], draws[2 * t + 1]
         assert eps_a.shape == (h.shape[0], agent.action_dim) and eps_s.shape == s.shape
         mean, std = o_actor(agent.actor, z[-1].detach() if detach_actor_input else z[-1])
         h, s = o_img_step(agent.wm.rssm, h, s, torch.tanh(mean + std * eps_a), eps_s)
         z.append(torch.cat([s, h], -1))
+        actor["mean"].append(mean.detach()); actor["std"].append(std.detach()); actor["noise"].append(eps_a)
     r = torch.stack([o_mlp(agent.wm.reward, z[t + 1])[:, 0] for t in range(cfg.horizon)])  # [H, N]
     v = torch.stack([o_mlp(agent.value, z[t])[:, 0] for t in range(cfg.horizon + 1)])  # [H+1, N]
     R = o_lambda_returns(r, v, cfg.discount, cfg.lam)
     w = torch.tensor([cfg.discount ** t for t in range(cfg.horizon)], dtype=R.dtype)[:, None]
-    return -(w * R).mean(), (w * 0.5 * (v[:-1] - R.detach()) ** 2).mean(), torch.stack(z)
+    extras = {"R": R.detach(), "v": v.detach(), **{k: torch.stack(x) for k, x in actor.items()}}  # [H, N, ...]
+    return -(w * R).mean(), (w * 0.5 * (v[:-1] - R.detach()) ** 2).mean(), torch.stack(z), extras
 
 
 def double_agent(seed=0, **kw):
@@ -647,12 +649,22 @@ def test_eq13_behaviour_loss_matches_the_float64_oracle_with_stop_gradient_actor
     agent, cfg = double_agent()
     post = start_states(cfg)
     noise = RecordNoise(monkeypatch)
-    actor_loss, value_loss = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
+    actor_loss, value_loss, diagnostics = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
     h, s = post["deter"].reshape(-1, cfg.deter_size), post["stoch"].reshape(-1, cfg.stoch_size)
     assert len(noise.draws) == 2 * cfg.horizon  # one actor action and one prior sample per step
-    o_actor_loss, o_value_loss, _ = o_behaviour(agent, h, s, noise.draws, cfg)
+    o_actor_loss, o_value_loss, _, o = o_behaviour(agent, h, s, noise.draws, cfg)
     torch.testing.assert_close(actor_loss, o_actor_loss)
     torch.testing.assert_close(value_loss, o_value_loss)
+    # the diagnostics are the means of the imagined λ-returns, of v(s_τ) for τ < H, and of the actor's draws
+    torch.testing.assert_close(diagnostics["imagined_return"], o["R"].mean())
+    torch.testing.assert_close(diagnostics["imagined_value"], o["v"][:-1].mean())
+    torch.testing.assert_close(diagnostics["actor_std"], o["std"].mean())
+    u = o["mean"] + o["std"] * o["noise"]  # [H, N, A], the pre-tanh sample
+    torch.testing.assert_close(diagnostics["actor_abs_mode"], torch.tanh(o["mean"]).abs().mean())
+    torch.testing.assert_close(diagnostics["actor_saturated"], (torch.tanh(u).abs() > 0.99).double().mean())
+    log_gauss = (-0.5 * ((u - o["mean"]) / o["std"]) ** 2 - torch.log(o["std"] * math.sqrt(2 * math.pi))).sum(-1)
+    log_pi = log_gauss + 2 * torch.log(torch.cosh(u)).sum(-1)  # density of tanh(u): / (1 - tanh²u) = · cosh²u
+    torch.testing.assert_close(diagnostics["actor_entropy"], -log_pi.mean())
     params = list(agent.actor.parameters())
     got = torch.autograd.grad(actor_loss, params)
     want = torch.autograd.grad(o_actor_loss, params)
@@ -668,10 +680,12 @@ def test_eq13_imagine_advances_h_by_deter_step_with_one_actor_action_per_step(mo
     post = start_states(cfg)
     h, s = post["deter"].reshape(-1, cfg.deter_size), post["stoch"].reshape(-1, cfg.stoch_size)
     noise = RecordNoise(monkeypatch)
-    feat = c2rl.imagine(agent.wm, agent.actor, h, s, cfg.horizon)
+    feat, draws = c2rl.imagine(agent.wm, agent.actor, h, s, cfg.horizon)
     assert feat.shape == (cfg.horizon + 1, 6, cfg.stoch_size + cfg.deter_size)
-    *_, z = o_behaviour(agent, h, s, noise.draws, cfg)
+    _, _, z, o = o_behaviour(agent, h, s, noise.draws, cfg)
     torch.testing.assert_close(feat, z)
+    assert set(draws) == {"action", "mean", "std", "noise"} and draws["action"].shape == (cfg.horizon, 6, 2)
+    torch.testing.assert_close(draws["action"], torch.tanh(o["mean"] + o["std"] * o["noise"]))
     assert all(not torch.allclose(feat[t, :, cfg.stoch_size:], feat[t + 1, :, cfg.stoch_size:]) for t in range(cfg.horizon))
 
 
@@ -682,7 +696,7 @@ def test_eq13_the_actor_step_is_one_clipped_adam_step_on_the_oracle_gradient(mon
     noise = RecordNoise(monkeypatch)
     c2rl.update_behaviour(agent, c2rl.make_optimizers(agent, cfg), post, cfg)
     h, s = post["deter"].reshape(-1, cfg.deter_size), post["stoch"].reshape(-1, cfg.stoch_size)
-    o_loss, _, _ = o_behaviour(twin, h, s, noise.draws, cfg)
+    o_loss, *_ = o_behaviour(twin, h, s, noise.draws, cfg)
     params = list(twin.actor.parameters())
     grads = torch.autograd.grad(o_loss, params)
     norm = torch.sqrt(sum((g ** 2).sum() for g in grads))
@@ -693,6 +707,52 @@ def test_eq13_the_actor_step_is_one_clipped_adam_step_on_the_oracle_gradient(mon
         m, v = 0.1 * g, 0.001 * g ** 2  # Adam's first step, bias-corrected: m̂ = g, v̂ = g²
         step = (m / 0.1) / (torch.sqrt(v / 0.001) + eps)
         torch.testing.assert_close(new, p - lr * step)
+
+
+def tanh_gaussian_entropy(mu, sigma):
+    """Differential entropy of a = tanh(u), u ~ N(μ, σ²), by quadrature over u in float64:
+    H(a) = H(u) + E[log(1 - tanh²u)] = ½ log(2πeσ²) - 2 E[log cosh u]."""
+    u = np.linspace(mu - 12 * sigma, mu + 12 * sigma, 400_001)
+    density = np.exp(-0.5 * ((u - mu) / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi))
+    log_cosh = np.logaddexp(u, -u) - np.log(2)
+    return 0.5 * np.log(2 * np.pi * np.e * sigma ** 2) - 2 * np.trapezoid(density * log_cosh, u)
+
+
+@pytest.mark.parametrize("mu,sigma", [(0.0, 0.5), (1.5, 1.0), (0.0, 5.0), (-3.0, 0.2)])
+def test_actor_entropy_is_a_monte_carlo_estimate_of_the_tanh_gaussians_entropy(mu, sigma):
+    g = torch.Generator().manual_seed(0)
+    n, A = 200_000, 2
+    mean, std = torch.full((n, A), mu, dtype=torch.float64), torch.full((n, A), sigma, dtype=torch.float64)
+    noise = torch.randn(n, A, generator=g, dtype=torch.float64)
+    draws = {"mean": mean, "std": std, "noise": noise, "action": torch.tanh(mean + std * noise)}
+    d = c2rl.actor_diagnostics(draws)
+    assert d["actor_entropy"].item() == pytest.approx(A * tanh_gaussian_entropy(mu, sigma), abs=0.03)
+    assert d["actor_std"].item() == pytest.approx(sigma)
+    assert d["actor_abs_mode"].item() == pytest.approx(abs(math.tanh(mu)))
+    want = 1 - torch.distributions.Normal(mu, sigma).cdf(torch.tensor(math.atanh(0.99))) \
+        + torch.distributions.Normal(mu, sigma).cdf(torch.tensor(-math.atanh(0.99)))
+    assert d["actor_saturated"].item() == pytest.approx(want.item(), abs=0.005)
+
+
+def test_actor_diagnostics_are_finite_where_the_actions_round_to_the_box_edge():
+    mean = torch.tensor([[5.0, -5.0]])  # float32: tanh(u) rounds to ±1 for |u| > 9
+    draws = {"mean": mean, "std": torch.full((1, 2), 4.0), "noise": torch.tensor([[3.0, -4.0]])}
+    draws["action"] = torch.tanh(draws["mean"] + draws["std"] * draws["noise"])
+    assert draws["action"].abs().min() == 1
+    d = c2rl.actor_diagnostics(draws)
+    assert all(torch.isfinite(v) for v in d.values()) and d["actor_saturated"] == 1
+    u = (draws["mean"] + draws["std"] * draws["noise"]).double()
+    log_gauss = (-0.5 * draws["noise"].double() ** 2 - torch.log(4.0 * torch.tensor(2 * math.pi).sqrt())).sum()
+    assert d["actor_entropy"].item() == pytest.approx(-(log_gauss + 2 * torch.log(torch.cosh(u)).sum()).item(), rel=1e-5)
+
+
+def test_action_stats_of_an_episode_name_a_constant_edge_action():
+    stuck = c2rl.action_stats(np.ones((50, 1), np.float32))
+    assert stuck == {"action_mean": 1.0, "action_std": 0.0, "action_saturated": 1.0}
+    mixed = c2rl.action_stats(np.array([[-1.0, 0.5], [0.995, -0.25]], np.float32))
+    assert mixed["action_mean"] == pytest.approx(0.06125)
+    assert mixed["action_std"] == pytest.approx(np.std([-1.0, 0.5, 0.995, -0.25]))
+    assert mixed["action_saturated"] == 0.5
 
 
 def test_initialisation_is_keras_glorot_uniform_zero_biases_and_an_orthogonal_recurrent_kernel():
@@ -735,14 +795,14 @@ def imagined_first_return(agent, h, s, a0, cfg, seed, later=None):
     """Each row's λ-return of taking a0 first; `later`: the actor's later actions to replay (the
     same noise is still drawn), else they are recorded into a new list."""
     torch.manual_seed(seed)
-    real, record = agent.actor.sample, later is None
+    real, record = agent.actor.draw, later is None
     later = [] if record else list(later)
-    agent.actor.sample = lambda z: (later.append(real(z)) or later[-1]) if record else (real(z), later.pop(0))[1]
+    agent.actor.draw = lambda z: (later.append(real(z)) or later[-1]) if record else (real(z), later.pop(0))[1]
     try:
-        feat = c2rl.imagine(agent.wm, agent.actor, h, s, cfg.horizon, first_action=a0)
+        feat, _ = c2rl.imagine(agent.wm, agent.actor, h, s, cfg.horizon, first_action=a0)
         return c2rl.imagined_returns(agent.wm, agent.value, feat, cfg)[0][0], later  # [N]
     finally:
-        del agent.actor.sample
+        del agent.actor.draw
 
 
 def test_plan_lr_zero_acts_with_the_actor_alone():
@@ -806,11 +866,11 @@ def wm_losses_and_grad(agent, cfg, batch):
     grads = torch.autograd.grad(loss, list(agent.wm.parameters()))
     torch.manual_seed(3)
     with c2rl.autocast(cfg, "cpu"):
-        actor_loss, value_loss = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
+        actor_loss, value_loss, _ = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
     metrics.update(loss_actor=actor_loss, loss_value=value_loss)
     torch.manual_seed(3)
     h, s = post["deter"].detach().flatten(0, 1), post["stoch"].detach().flatten(0, 1)
-    returns, _ = c2rl.imagined_returns(agent.wm, agent.value, c2rl.imagine(agent.wm, agent.actor, h, s, cfg.horizon), cfg)
+    returns, _ = c2rl.imagined_returns(agent.wm, agent.value, c2rl.imagine(agent.wm, agent.actor, h, s, cfg.horizon)[0], cfg)
     metrics["mean_abs_return"] = returns.abs().mean()
     return {k: v.item() for k, v in metrics.items()}, torch.cat([g.flatten() for g in grads])
 
@@ -1079,8 +1139,13 @@ def test_tiny_training_run_on_dm_control_logs_finite_losses_and_an_evaluation(tm
     losses = [r for r in rows if "loss_sscl" in r]
     assert losses, "no training row"
     for r in losses:
-        for k in ("loss_sscl", "loss_dscl", "loss_kl", "loss_reward", "loss_actor", "loss_value"):
-            assert math.isfinite(r[k])
+        for k in ("loss_sscl", "loss_dscl", "loss_kl", "loss_reward", "loss_actor", "loss_value", "actor_std",
+                  "actor_entropy", "actor_abs_mode", "actor_saturated", "imagined_return", "imagined_value"):
+            assert math.isfinite(r[k]), k
+        assert r["actor_std"] > 0 and 0 <= r["actor_abs_mode"] <= 1 and 0 <= r["actor_saturated"] <= 1
+    episodes = [r for r in rows if "train_return" in r]
+    assert episodes and all(-1 <= r["action_mean"] <= 1 and r["action_std"] > 0 and 0 <= r["action_saturated"] <= 1
+                            for r in episodes)
     evals = [r for r in rows if "eval_return" in r]
     assert evals and math.isfinite(evals[-1]["eval_return"])
     assert summary["env_steps"] >= cfg.steps
@@ -1281,6 +1346,30 @@ def test_run_directory_holds_config_metrics_episodes_checkpoint_and_videos(tmp_p
     videos = sorted((d / "videos").glob("*.mp4"))
     assert videos and natural_bg.decode_video(videos[0], 64, 5).shape[0] > 0
     assert list(d.glob("events.out.tfevents.*")), "TensorBoard events"
+
+
+def test_run_json_records_the_code_the_machine_and_every_start_of_the_run(tmp_path):
+    cfg = tiny_cfg(tmp_path, steps=200, eval_every=1000)
+    c2rl.train(cfg, quiet=True)
+    c2rl.train(dataclasses.replace(cfg, resume=cfg.logdir, steps=300, threads=1), quiet=True)
+    runs = json.loads((Path(cfg.logdir) / "run.json").read_text())["runs"]
+    assert [r["env_steps"] for r in runs] == [0, 200] and [r["threads"] for r in runs] == [2, 1]
+    git = subprocess.run(["git", "-C", str(HERE), "rev-parse", "HEAD"], capture_output=True, text=True)
+    for r in runs:
+        assert r["commit"] == (git.stdout.strip() if git.returncode == 0 else None)
+        assert isinstance(r["local_changes"], bool) or r["commit"] is None
+        assert r["torch"] == torch.__version__ and r["device"] == "cpu" and r["cpu"]
+        assert r["precision"] == json.loads((Path(cfg.logdir) / "config.json").read_text())["precision"]
+        assert (r["cpu_flags"]["amx_bf16"] or r["cpu_flags"]["avx512_bf16"]) == c2rl.cpu_has_bf16_units()
+    c2rl.train(dataclasses.replace(cfg, resume=cfg.logdir, steps=300), quiet=True)  # finished: nothing changes
+    assert len(json.loads((Path(cfg.logdir) / "run.json").read_text())["runs"]) == 2
+
+
+def test_provenance_outside_a_git_checkout_says_so(monkeypatch):
+    real = subprocess.run
+    monkeypatch.setattr(c2rl.subprocess, "run", lambda cmd, **kw: real(["false"], **kw))
+    info = c2rl.provenance(torch.device("cpu"), "fp32")
+    assert info["commit"] is None and info["local_changes"] is None and info["precision"] == "fp32"
 
 
 def test_run_killed_with_sigkill_resumes_to_the_same_metrics_as_an_uninterrupted_run(tmp_path):
@@ -1580,6 +1669,29 @@ def test_experiments_plot_groups_seeds_into_mean_and_std(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_experiments_plot_draws_any_logged_metric(tmp_path, capsys):
+    import experiments
+    for seed in (0, 1):
+        d = tmp_path / f"s{seed}"
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"task": "reacher_easy", "method": "c2rl", "beta": 1.5, "seed": seed}))
+        rows = [{"env_steps": 0, "eval_return": 1.0}] + [{"env_steps": s, "loss_actor": 0.0, "actor_abs_mode": seed + s / 1000}
+                                                         for s in (1000, 2000)]
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    runs = [experiments.read_run(tmp_path / f"s{s}", ["actor_abs_mode"]) for s in (0, 1)]
+    steps, mean, std = experiments.mean_std_curve(runs, "actor_abs_mode")
+    np.testing.assert_allclose(steps, [1000, 2000])  # the training rows, not the evaluations
+    np.testing.assert_allclose(mean, [1.5, 2.5])
+    np.testing.assert_allclose(std, [0.5, 0.5])
+    out = tmp_path / "actor.png"
+    argv = ["plot", str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(out)]
+    assert experiments.main([*argv, "--metric", "actor_abs_mode", "eval_return"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    capsys.readouterr()
+    assert experiments.main([*argv, "--metric", "no_such_column"]) == 2
+    assert "no rows of no_such_column" in capsys.readouterr().err
+
+
 def test_experiments_names_group_runs_into_curves(tmp_path):
     import experiments
     dirs = []
@@ -1758,6 +1870,16 @@ def test_sweep_grid_gives_cvrl_no_beta_axis_and_resumes_only_interrupted_runs(tm
                tmp_path / spec["name"] / "checkpoints" / "latest.pt")
     cmd, status = experiments.command(spec, tmp_path, [])
     assert status == "interrupted" and cmd[-2:] == ["--resume", str(tmp_path / spec["name"])]
+
+
+def test_sweep_seed_first_puts_the_methods_of_one_seed_side_by_side():
+    names = lambda specs: [s["name"] for s in specs]
+    plain = experiments.grid(["cartpole_swingup"], ["c2rl", "cvrl"], [1.5], [0, 1, 2])
+    first = experiments.grid(["cartpole_swingup"], ["c2rl", "cvrl"], [1.5], [0, 1, 2], seed_first=True)
+    assert sorted(names(plain)) == sorted(names(first))
+    assert [s["name"].split("__")[1] for s in plain[:3]] == ["c2rl"] * 3  # method by method
+    assert names(first)[:2] == ["cartpole_swingup__c2rl__beta1.5__seed0", "cartpole_swingup__cvrl__seed0"]
+    assert [s["seed"] for s in first] == [0, 0, 1, 1, 2, 2]
 
 
 def test_sweep_of_two_tiny_runs_locally_then_skips_them(tmp_path):
