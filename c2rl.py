@@ -67,10 +67,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-# --- config -------------------------------------------------------------------------------------
+# --- config ---------------------------------------------------------------------------------------
 
-PAPER_TASKS = ("reacher_easy", "walker_walk", "cheetah_run", "ball_in_cup_catch", "finger_spin",
-               "cartpole_swingup")
 PLANET_ACTION_REPEAT = {"cartpole": 8, "reacher": 4, "cheetah": 4, "finger": 2, "ball_in_cup": 4,
                         "walker": 2}
 
@@ -225,8 +223,7 @@ def validate(cfg: Config) -> None:
         if not ok:
             raise ValueError(message)
 
-
-# --- the paper's math: pure functions -----------------------------------------------------------
+# --- the paper's math: pure functions -------------------------------------------------------------
 
 def limited_returns(rewards: torch.Tensor, M: int) -> torch.Tensor:
     """Eq. 10 numerator: R_t = sum_{i=max(0, t-M+1)}^{t} r_i over the last axis; [..., T] -> [..., T]."""
@@ -292,8 +289,7 @@ def kl_normal(mean_q, std_q, mean_p, std_p) -> torch.Tensor:
     var_ratio = (std_q / std_p) ** 2
     return 0.5 * (var_ratio + ((mean_q - mean_p) / std_p) ** 2 - 1 - var_ratio.log()).sum(-1)
 
-
-# --- networks -----------------------------------------------------------------------------------
+# --- networks -------------------------------------------------------------------------------------
 
 def full(x: torch.Tensor) -> torch.Tensor:
     """bf16 / fp16 -> float32 (float32 and float64 pass unchanged): where a head's output feeds a
@@ -404,6 +400,52 @@ class Compatibility(nn.Module):
         return full(self.g(feat)), full(self.k(embed))
 
 
+class Actor(nn.Module):
+    """Eq. 11: a = tanh(μ(z) + σ(z) ε), ε ~ N(0, I); four ELU layers (Dreamer v1 scaling of μ, σ)."""
+
+    def __init__(self, feat: int, action_dim: int, size: int):
+        super().__init__()
+        self.net = mlp(feat, size, 4, 2 * action_dim)
+        self.raw_init_std = math.log(math.exp(5.0) - 1)  # softplus^-1(5): initial σ = 5
+
+    def forward(self, feat):
+        mean, std = full(self.net(feat)).chunk(2, -1)  # float32: tanh and softplus of the heads
+        return 5 * torch.tanh(mean / 5), F.softplus(std + self.raw_init_std) + 1e-4
+
+    def sample(self, feat):
+        return self.draw(feat)["action"]
+
+    def draw(self, feat) -> dict:
+        """A sample a = tanh(μ + σ ε), ε ~ N(0, I), with what it was drawn from: action, mean,
+        std, noise, each [..., A]."""
+        mean, std = self(feat)
+        noise = torch.randn_like(std)
+        return {"action": torch.tanh(mean + std * noise), "mean": mean, "std": std, "noise": noise}
+
+    def mode(self, feat):
+        """The evaluation action tanh(μ): the squashed mode of the Gaussian, deterministic and free;
+        Dreamer's most likely of 100 samples of the squashed density sits at ±1 while σ is large."""
+        return torch.tanh(self(feat)[0])
+
+
+def keras_init(module: nn.Module) -> nn.Module:
+    """Initialise as CVRL's and Dreamer's code do (Keras' defaults): Glorot-uniform kernels of dense
+    and conv layers, zero biases, Glorot-uniform input and orthogonal recurrent kernels in the GRU.
+    (PyTorch's defaults draw the 400-wide layers' weights ~1.7x smaller.)"""
+    for m in module.modules():
+        if isinstance(m, (nn.Linear, nn.Conv2d)):
+            nn.init.xavier_uniform_(m.weight)  # fan_in and fan_out include the conv kernel's area
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.GRUCell):
+            nn.init.xavier_uniform_(m.weight_ih)
+            nn.init.orthogonal_(m.weight_hh)  # [3·deter, deter]: orthonormal columns, as Keras' [deter, 3·deter]
+            nn.init.zeros_(m.bias_ih)
+            nn.init.zeros_(m.bias_hh)
+    return module
+
+# --- world model (Eq. 1, 9) -----------------------------------------------------------------------
+
 class WorldModel(nn.Module):
     def __init__(self, cfg: Config, action_dim: int):
         super().__init__()
@@ -414,6 +456,10 @@ class WorldModel(nn.Module):
         self.f1 = Compatibility(Fs, E, cfg.compat_size, cfg.compat_obs_size)  # θ1: SSCL
         # θ2: DSCL's own parameters (Sec. 3.1); CVRL has no DSCL
         self.f2 = Compatibility(Fs, E, cfg.compat_size, cfg.compat_obs_size) if cfg.method == "c2rl" else None
+
+
+def features(state: dict) -> torch.Tensor:
+    return torch.cat([state["stoch"], state["deter"]], -1)  # z_t = [s_t, h_t]
 
 
 def sequence_logits(f: Compatibility, feat, embed) -> torch.Tensor:
@@ -428,10 +474,6 @@ def batch_logits(f: Compatibility, feat, embed) -> torch.Tensor:
     g, k = f.branches(feat.flatten(0, 1), embed.flatten(0, 1))  # [N, D] each, float32
     with torch.autocast(g.device.type, enabled=False):  # the scores in float32 (see Compatibility)
         return g @ k.T
-
-
-def features(state: dict) -> torch.Tensor:
-    return torch.cat([state["stoch"], state["deter"]], -1)  # z_t = [s_t, h_t]
 
 
 def world_model_loss(wm: WorldModel, obs, action, reward, bins, cfg: Config):
@@ -461,36 +503,7 @@ def world_model_loss(wm: WorldModel, obs, action, reward, bins, cfg: Config):
     metrics["loss_model"] = loss
     return loss, metrics, post
 
-
-# --- behaviour ----------------------------------------------------------------------------------
-
-class Actor(nn.Module):
-    """Eq. 11: a = tanh(μ(z) + σ(z) ε), ε ~ N(0, I); four ELU layers (Dreamer v1 scaling of μ, σ)."""
-
-    def __init__(self, feat: int, action_dim: int, size: int):
-        super().__init__()
-        self.net = mlp(feat, size, 4, 2 * action_dim)
-        self.raw_init_std = math.log(math.exp(5.0) - 1)  # softplus^-1(5): initial σ = 5
-
-    def forward(self, feat):
-        mean, std = full(self.net(feat)).chunk(2, -1)  # float32: tanh and softplus of the heads
-        return 5 * torch.tanh(mean / 5), F.softplus(std + self.raw_init_std) + 1e-4
-
-    def sample(self, feat):
-        return self.draw(feat)["action"]
-
-    def draw(self, feat) -> dict:
-        """A sample a = tanh(μ + σ ε), ε ~ N(0, I), with what it was drawn from: action, mean,
-        std, noise, each [..., A]."""
-        mean, std = self(feat)
-        noise = torch.randn_like(std)
-        return {"action": torch.tanh(mean + std * noise), "mean": mean, "std": std, "noise": noise}
-
-    def mode(self, feat):
-        """The evaluation action tanh(μ): the squashed mode of the Gaussian, deterministic and free;
-        Dreamer's most likely of 100 samples of the squashed density sits at ±1 while σ is large."""
-        return torch.tanh(self(feat)[0])
-
+# --- behaviour (Eq. 11-14, Sec. 3) ----------------------------------------------------------------
 
 def imagine(wm: WorldModel, actor: Actor, deter, stoch, horizon: int, first_action=None):
     """Roll the prior forward from start states [N, ...] with actor samples -> (features [H+1, N, F],
@@ -563,25 +576,6 @@ def behaviour_loss(wm: WorldModel, actor: Actor, value: nn.Module, post: dict, c
     return actor_loss, value_loss, diagnostics
 
 
-# --- agent, optimisation ------------------------------------------------------------------------
-
-def keras_init(module: nn.Module) -> nn.Module:
-    """Initialise as CVRL's and Dreamer's code do (Keras' defaults): Glorot-uniform kernels of dense
-    and conv layers, zero biases, Glorot-uniform input and orthogonal recurrent kernels in the GRU.
-    (PyTorch's defaults draw the 400-wide layers' weights ~1.7x smaller.)"""
-    for m in module.modules():
-        if isinstance(m, (nn.Linear, nn.Conv2d)):
-            nn.init.xavier_uniform_(m.weight)  # fan_in and fan_out include the conv kernel's area
-            if m.bias is not None:
-                nn.init.zeros_(m.bias)
-        elif isinstance(m, nn.GRUCell):
-            nn.init.xavier_uniform_(m.weight_ih)
-            nn.init.orthogonal_(m.weight_hh)  # [3·deter, deter]: orthonormal columns, as Keras' [deter, 3·deter]
-            nn.init.zeros_(m.bias_ih)
-            nn.init.zeros_(m.bias_hh)
-    return module
-
-
 class Agent(nn.Module):
     def __init__(self, cfg: Config, action_dim: int):
         super().__init__()
@@ -629,6 +623,7 @@ def plan_action(agent: Agent, deter, stoch, action, cfg: Config) -> torch.Tensor
         grad, = torch.autograd.grad(returns[0].sum(), action)  # each row's return depends on its own action
     return (action + cfg.plan_lr * grad).clamp(-1, 1).detach()
 
+# --- optimisation: one update of each model, in mixed precision -----------------------------------
 
 @functools.lru_cache(maxsize=None)
 def cpu_has_bf16_units() -> bool:
@@ -699,46 +694,7 @@ def update_behaviour(agent: Agent, opts: dict, post: dict, cfg: Config) -> dict:
     _step(opts["value"], value_params, value_grads, cfg.grad_clip)
     return {"loss_actor": actor_loss.detach(), "loss_value": value_loss.detach(), **diagnostics}
 
-
-def to_device(sample: dict, device) -> dict:
-    """numpy batch [B, T, ...] -> time-major tensors [T, B, ...] on device (frames stay uint8)."""
-    out = {}
-    for k, v in sample.items():
-        t = torch.from_numpy(np.ascontiguousarray(np.swapaxes(v, 0, 1)))
-        out[k] = t.to(device, non_blocking=True)
-    return out
-
-
-class ReturnRange:
-    """R_min / R_max of Eq. 10: running extremes of the limited return over every sample seen."""
-
-    def __init__(self):
-        self.low, self.high = math.inf, -math.inf
-
-    def update(self, limited: np.ndarray):
-        self.low, self.high = min(self.low, float(limited.min())), max(self.high, float(limited.max()))
-
-    def bins(self, limited: np.ndarray, n_bins: int) -> np.ndarray:
-        return discretize_returns(torch.from_numpy(limited), self.low, self.high, n_bins).numpy()
-
-
-def sample_batch(replay: "Replay", returns: ReturnRange, cfg: Config, device) -> dict:
-    """A [T, B] batch on device with the DSCL bins of its limited returns (Eq. 10)."""
-    sample = replay.sample(cfg.batch_size, cfg.seq_len)
-    returns.update(sample["limited"])
-    sample["bins"] = returns.bins(sample.pop("limited"), cfg.return_bins)
-    return to_device(sample, device)
-
-
-def train_batch(agent: Agent, opts: dict, replay: "Replay", returns: ReturnRange, cfg: Config,
-                device) -> dict:
-    """One update: sample, update the world model, then the behaviour from its posterior states."""
-    metrics, post = update_world_model(agent, opts, sample_batch(replay, returns, cfg, device), cfg)
-    metrics.update(update_behaviour(agent, opts, post, cfg))
-    return metrics
-
-
-# --- replay -------------------------------------------------------------------------------------
+# --- replay, with Eq. 10's R_min / R_max and bins -------------------------------------------------
 
 class Replay:
     """Whole episodes in uint8, sampled as sequences from one episode each (SSCL's segments).
@@ -772,7 +728,36 @@ class Replay:
         return sum(v.nbytes for e in self.episodes for v in e.values())
 
 
-# --- environment --------------------------------------------------------------------------------
+class ReturnRange:
+    """R_min / R_max of Eq. 10: running extremes of the limited return over every sample seen."""
+
+    def __init__(self):
+        self.low, self.high = math.inf, -math.inf
+
+    def update(self, limited: np.ndarray):
+        self.low, self.high = min(self.low, float(limited.min())), max(self.high, float(limited.max()))
+
+    def bins(self, limited: np.ndarray, n_bins: int) -> np.ndarray:
+        return discretize_returns(torch.from_numpy(limited), self.low, self.high, n_bins).numpy()
+
+
+def sample_batch(replay: "Replay", returns: ReturnRange, cfg: Config, device) -> dict:
+    """A [T, B] batch on device with the DSCL bins of its limited returns (Eq. 10)."""
+    sample = replay.sample(cfg.batch_size, cfg.seq_len)
+    returns.update(sample["limited"])
+    sample["bins"] = returns.bins(sample.pop("limited"), cfg.return_bins)
+    return to_device(sample, device)
+
+
+def to_device(sample: dict, device) -> dict:
+    """numpy batch [B, T, ...] -> time-major tensors [T, B, ...] on device (frames stay uint8)."""
+    out = {}
+    for k, v in sample.items():
+        t = torch.from_numpy(np.ascontiguousarray(np.swapaxes(v, 0, 1)))
+        out[k] = t.to(device, non_blocking=True)
+    return out
+
+# --- environment ----------------------------------------------------------------------------------
 
 class _QuietAbsl(logging.Filter):
     def filter(self, record):  # MuJoCo repeats this deprecation at every model compile
@@ -837,124 +822,6 @@ class DMCEnv:
         return self.render(), reward, ts.last() or self.t >= self.max_steps
 
 
-# --- training loop ------------------------------------------------------------------------------
-
-def keep_freed_memory():
-    """Ask glibc to serve every allocation from the heap and never give it back to the kernel
-    (M_MMAP_MAX = 0, M_TRIM_THRESHOLD = -1). Otherwise the multi-MB activations of an update are
-    fresh pages that fault in again on every update: with trimming at 1 GiB a paper-size update still
-    faulted 0.1-1 GB in on most updates; with none, the heap stops growing after ~7 updates and an
-    update faults nothing (world model 1.9 -> 1.5 s on 2 CPU cores), at the same ~3.4 GiB peak RSS.
-    A no-op where libc has no mallopt."""
-    try:
-        import ctypes
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-4, 0)  # M_MMAP_MAX
-        libc.mallopt(-1, -1)  # M_TRIM_THRESHOLD: -1 disables trimming
-    except (OSError, AttributeError):
-        pass
-
-
-class NonFiniteLoss(RuntimeError):
-    pass
-
-
-def check_finite(stacked: torch.Tensor, names: list, env_steps: int):
-    """stacked [updates, K] metrics: name the losses of the first update that went non-finite."""
-    bad = ~torch.isfinite(stacked)
-    if bad.any():
-        first = int(bad.any(1).nonzero()[0])
-        named = [n for n, b in zip(names, bad[first]) if b]
-        named = [n for n in named if n.startswith("loss_") and n != "loss_model"] or named  # the cause, not the sum
-        raise NonFiniteLoss(f"{', '.join(named)} became {stacked[first, names.index(named[0])].item()} "
-                            f"at update {first + 1} of the phase ending at env step {env_steps}; stopping")
-
-
-def seed_everything(seed: int, deterministic: bool):
-    torch.manual_seed(seed)
-    np.random.seed(seed)  # only third-party code reads the global generator; ours take their own
-    if deterministic:
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # before cuBLAS is first used
-        # warn_only: a CUDA kernel without a deterministic version warns instead of stopping the run
-        torch.use_deterministic_algorithms(True, warn_only=True)
-        torch.backends.cudnn.benchmark = False
-
-
-def cpu_cores() -> int:
-    """Cores this process may run on (a container's share, not the host's count)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda asked for, but torch sees no CUDA device")
-    return torch.device(name)
-
-
-class Every:
-    """How many `every`-step intervals are due: 1 at the first call, then one per interval passed."""
-
-    def __init__(self, every: int):
-        self.every, self.last = every, None
-
-    def __call__(self, step: int) -> int:
-        if self.last is None:
-            self.last = step
-            return 1
-        due = (step - self.last) // self.every
-        self.last += due * self.every
-        return due
-
-
-def atomic_write(path: Path, write):
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
-
-
-class Logger:
-    """metrics.jsonl rows (every row carries env_steps), a one-line console summary, and TensorBoard
-    events (charts/..., losses/...) when tensorboard is installed."""
-
-    def __init__(self, logdir: Path, quiet: bool = False, cfg: Config | None = None):
-        self.path, self.quiet, self.tb, self.pending = logdir / "metrics.jsonl", quiet, None, []
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-            self.tb = SummaryWriter(str(logdir))
-            if cfg is not None:
-                table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(cfg).items())
-                self.tb.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
-        except ImportError:
-            pass
-
-    def write(self, row: dict, echo=None):
-        row = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}
-        with open(self.path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        self.pending.append(row)
-        if echo and not self.quiet:
-            echo(" | ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
-                            for k, v in row.items()))
-
-    def flush_tensorboard(self):
-        """Hand the rows written since the last checkpoint to TensorBoard: rows that a resume sets
-        aside never reach it, so each step appears once."""
-        if self.tb is not None:
-            for row in self.pending:
-                for k, v in row.items():
-                    if k != "env_steps" and isinstance(v, (int, float)):
-                        tag = f"losses/{k[5:]}" if k.startswith("loss_") else f"charts/{k}"
-                        self.tb.add_scalar(tag, v, row["env_steps"])
-            self.tb.flush()
-        self.pending = []
-
-    def close(self):
-        if self.tb is not None:
-            self.tb.close()
-
-
 def run_episode(env: DMCEnv, agent: Agent, device, explore: bool, noise: float, rng=None):
     """One episode with the agent (or uniform random actions when rng is given) -> episode dict."""
     obs = env.reset()
@@ -980,88 +847,36 @@ def action_stats(actions: np.ndarray) -> dict:
     return {"action_mean": float(actions.mean()), "action_std": float(actions.std()),
             "action_saturated": float((np.abs(actions) > 0.99).mean())}
 
+# --- the training loop ----------------------------------------------------------------------------
 
-def synthetic_batch(cfg: Config, action_dim: int, device) -> dict:
-    T, B, S = cfg.seq_len, cfg.batch_size, cfg.image_size
-    return {"obs": torch.randint(0, 256, (T, B, S, S, 3), dtype=torch.uint8, device=device),
-            "action": torch.rand(T, B, action_dim, device=device) * 2 - 1,
-            "reward": torch.rand(T, B, device=device),
-            "bins": torch.randint(0, cfg.return_bins, (T, B), device=device)}
+class Every:
+    """How many `every`-step intervals are due: 1 at the first call, then one per interval passed."""
 
+    def __init__(self, every: int):
+        self.every, self.last = every, None
 
-def time_update(agent: Agent, cfg: Config, device, repeats: int = 1, warmup: int = 1) -> tuple[float, float]:
-    """Median seconds of a world-model and a behaviour update on a synthetic batch, after `warmup`
-    untimed updates; restores every parameter and RNG afterwards, so a timed run trains exactly like
-    an untimed one."""
-    saved = copy.deepcopy(agent.state_dict())
-    opts = make_optimizers(agent, cfg)
-    wm_s, beh_s = [], []
-    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-        batch = synthetic_batch(cfg, agent.action_dim, device)
-        for _ in range(warmup + repeats):
-            t0 = time.perf_counter()
-            _, post = update_world_model(agent, opts, batch, cfg)
-            sync(device); t1 = time.perf_counter()
-            update_behaviour(agent, opts, post, cfg)
-            sync(device); t2 = time.perf_counter()
-            wm_s.append(t1 - t0); beh_s.append(t2 - t1)
-    agent.load_state_dict(saved)
-    return float(np.median(wm_s[warmup:])), float(np.median(beh_s[warmup:]))
+    def __call__(self, step: int) -> int:
+        if self.last is None:
+            self.last = step
+            return 1
+        due = (step - self.last) // self.every
+        self.last += due * self.every
+        return due
 
 
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-
-
-def default_logdir(cfg: Config) -> Path:
-    return Path("runs") / f"{cfg.task}__{cfg.method}__seed{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
-
-
-# --- run directory: episodes, checkpoints, resume -----------------------------------------------
-
-class Interrupted(Exception):
+class NonFiniteLoss(RuntimeError):
     pass
 
 
-def _interrupt(signum, frame):
-    raise Interrupted(signal.Signals(signum).name)
-
-
-def save_episode(directory: Path, index: int, episode: dict):
-    """episodes/{index:06d}-{steps}.npz, compressed uint8 frames; temp file + os.replace."""
-    name = f"{index:06d}-{len(episode['reward']) - 1}.npz"
-
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, obs=episode["obs"], action=episode["action"], reward=episode["reward"])
-    atomic_write(directory / name, write)
-
-
-def episode_files(directory: Path) -> list[tuple[int, Path]]:
-    return sorted((int(p.name.split("-")[0]), p) for p in directory.glob("[0-9]*-[0-9]*.npz"))
-
-
-def load_checkpoint(run_dir: Path, prefix: str = "--resume ") -> dict:
-    """checkpoints/latest.pt of a run directory, or ValueError with one line (prefix + run_dir: why)."""
-    path = Path(run_dir) / "checkpoints" / "latest.pt"
-    where = f"{prefix}{run_dir}"
-    if not path.exists():
-        what = "not a c2rl run directory" if not (Path(run_dir) / "config.json").exists() else "no checkpoint"
-        raise ValueError(f"{where}: {what} (no {path})")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        ckpt["config"], ckpt["agent"], ckpt["counters"]
-    except Exception as e:
-        raise ValueError(f"{where}: checkpoint {path} is unreadable ({type(e).__name__})") from None
-    unknown = sorted(set(ckpt["config"]) - {f.name for f in dataclasses.fields(Config)})
-    if unknown:
-        raise ValueError(f"{where}: the checkpoint was written by another version of c2rl "
-                         f"(unknown settings: {', '.join(unknown)})")
-    return ckpt
-
-
-RESUMABLE_CHANGES = ("resume", "steps", "device", "threads", "allow_missing_episodes")  # may differ from the checkpoint
+def check_finite(stacked: torch.Tensor, names: list, env_steps: int):
+    """stacked [updates, K] metrics: name the losses of the first update that went non-finite."""
+    bad = ~torch.isfinite(stacked)
+    if bad.any():
+        first = int(bad.any(1).nonzero()[0])
+        named = [n for n, b in zip(names, bad[first]) if b]
+        named = [n for n in named if n.startswith("loss_") and n != "loss_model"] or named  # the cause, not the sum
+        raise NonFiniteLoss(f"{', '.join(named)} became {stacked[first, names.index(named[0])].item()} "
+                            f"at update {first + 1} of the phase ending at env step {env_steps}; stopping")
 
 
 class Run:
@@ -1126,6 +941,234 @@ class Run:
             env.env.task.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
         for k, g in self._generators().items():
             g.bit_generator.state = rng[k]
+
+
+def train_batch(agent: Agent, opts: dict, replay: "Replay", returns: ReturnRange, cfg: Config,
+                device) -> dict:
+    """One update: sample, update the world model, then the behaviour from its posterior states."""
+    metrics, post = update_world_model(agent, opts, sample_batch(replay, returns, cfg, device), cfg)
+    metrics.update(update_behaviour(agent, opts, post, cfg))
+    return metrics
+
+
+def train(cfg: Config, quiet: bool = False, preset_note: str = "") -> dict:
+    """Train C2RL per cfg (resuming cfg.resume when set); returns a summary (final eval return,
+    env steps, seconds, logdir). The loop is Dreamer's: prefill with random actions, then collect an
+    episode -> train every train_every env steps -> evaluate every eval_every env steps; the run
+    directory's bookkeeping is RunDir's, called at the loop's consistent points."""
+    cfg, run, rundir, update_s, step_s, why_precision = open_run(cfg, quiet)
+    if run.counters["finished"]:
+        return {"eval_return": float("nan"), "env_steps": run.counters["env_steps"], "logdir": str(rundir.path),
+                "seconds": 0.0, "already_finished": True}
+    device, log = run.device, Logger(rundir.path, quiet, cfg)
+    agent, counters = run.agent, run.counters
+
+    say = (lambda *a: None) if quiet else print
+    eta = eta_seconds(cfg, counters["env_steps"], counters["evals"], update_s, step_s)
+    say(f"c2rl: task {cfg.task} | method {cfg.method} | device {device} | preset {cfg.preset}{preset_note} | "
+        f"precision {cfg.precision} ({why_precision}) | "
+        f"{'resuming at ' + str(counters['env_steps']) + ' of ' if rundir.ckpt else ''}{cfg.steps} env steps | "
+        f"update {update_s:.2f} s | acting step {1000 * step_s:.1f} ms | ETA {eta / 3600:.1f} h | logdir {rundir.path}")
+    progress = Progress(cfg, counters["env_steps"], update_s, step_s, quiet)  # the bar below that line
+    wall0, start = counters["wall_s"], time.perf_counter()
+    wall = lambda: wall0 + time.perf_counter() - start  # carried over resumes
+
+    def evaluate() -> float:
+        row = {"env_steps": counters["env_steps"]}
+        for name, env in run.eval_envs.items():  # the held-out videos first, then the training ones
+            t0 = time.perf_counter()
+            # the extra evaluation draws from a forked torch generator: it leaves training unchanged
+            fork = name != "eval_return"
+            with torch.random.fork_rng(devices=[device] if device.type == "cuda" else [], enabled=fork):
+                episodes = [run_episode(env, agent, device, False, 0) for _ in range(cfg.eval_episodes)]
+            progress.measured(step_s=(time.perf_counter() - t0) / sum(len(e["reward"]) - 1 for e in episodes))
+            row[name] = float(np.mean([ep["reward"].sum() for ep in episodes]))
+            if name == "eval_return" and cfg.video_every and counters["evals"] % cfg.video_every == 0:
+                write_video(rundir.path / "videos" / f"eval_{counters['env_steps']:08d}.mp4", episodes[0]["obs"])
+        counters["evals"] += 1
+        log.write({**row, "wall_s": wall()}, progress.write)
+        return row["eval_return"]
+
+    def collect() -> dict:
+        random_phase = counters["env_steps"] < cfg.prefill
+        t0 = time.perf_counter()
+        ep = run_episode(run.env, agent, device, True, cfg.expl_noise, run.explore_rng if random_phase else None)
+        if not random_phase:
+            progress.measured(step_s=(time.perf_counter() - t0) / (len(ep["reward"]) - 1))
+        save_episode(rundir.episodes, counters["episodes"], ep)
+        run.replay.add(ep)
+        counters["episodes"] += 1
+        counters["env_steps"] += (len(ep["reward"]) - 1) * cfg.action_repeat
+        log.write({"env_steps": counters["env_steps"], "train_return": float(ep["reward"].sum()),
+                   **action_stats(ep["action"][1:])})
+        return ep
+
+    def train_phase(updates: int):
+        t0 = time.perf_counter()
+        rows = [train_batch(agent, run.opts, run.replay, run.returns, cfg, device) for _ in range(updates)]
+        stacked = torch.stack([torch.stack(list(m.values())) for m in rows]).cpu()  # [U, K]
+        check_finite(stacked, list(rows[0]), counters["env_steps"])
+        progress.measured(update_s=(time.perf_counter() - t0) / updates)
+        row = dict(zip(rows[0], stacked.mean(0).tolist()))  # one host sync per phase
+        log.write({"env_steps": counters["env_steps"], **row, "r_min": run.returns.low,
+                   "r_max": run.returns.high, "fps": (counters["env_steps"] - done0) / (time.perf_counter() - start)})
+
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    done0, eval_return = counters["env_steps"], float("nan")
+    try:
+        while counters["env_steps"] < cfg.steps:
+            if run.should_eval(counters["env_steps"]):
+                eval_return = evaluate()
+                rundir.checkpoint(run, log, wall())
+            before = counters["env_steps"]
+            ep = collect()
+            if counters["env_steps"] >= cfg.prefill:
+                phases = run.should_train(counters["env_steps"])  # every train_every env steps
+                if phases:
+                    train_phase(phases * cfg.train_steps)
+            rundir.checkpoint(run, log, wall())  # a consistent point: the loop's top
+            progress.show(counters["env_steps"] - before, counters["env_steps"], counters["evals"],
+                          float(ep["reward"].sum()))
+        eval_return = evaluate()
+        counters["finished"] = True
+        rundir.checkpoint(run, log, wall())
+    except Interrupted as e:
+        # no checkpoint of a half-done phase: the last one is consistent, and a resume repeats the rest
+        raise Interrupted(f"{e} at env step {counters['env_steps']}; continue with --resume {rundir.path} "
+                          f"(from its last checkpoint)") from None
+    finally:
+        progress.close()
+        log.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return {"eval_return": eval_return, "env_steps": counters["env_steps"], "logdir": str(rundir.path),
+            "seconds": time.perf_counter() - start, "wall_s": wall()}
+
+# --- CLI ------------------------------------------------------------------------------------------
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage block: the valid task list alone is long
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(
+        description="C2RL: Constrained Contrastive RL from dm_control pixels. The defaults shown "
+                    "are the paper's; --preset auto (the default) runs the paper preset on a CUDA "
+                    "device and the cpu preset on a CPU; explicit flags win over any preset.",
+        argument_default=argparse.SUPPRESS)
+    for f in dataclasses.fields(Config):
+        flag = "--" + f.name.replace("_", "-")
+        kind = {"bool": bool, "int": int, "float": float, "str": str}[f.type if isinstance(f.type, str) else f.type.__name__]
+        if kind is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=f.metadata["help"])
+        else:
+            parser.add_argument(flag, type=kind, help=f"{f.metadata['help']} (paper: {f.default})",
+                                metavar=f.name.upper() if kind is not str else "NAME")
+    return parser
+
+
+def new_config(given: dict) -> Config:
+    """Explicit flags {name: value} over their preset (auto resolved for the device asked for)."""
+    preset = given.get("preset", Config.preset)
+    if preset == "auto":
+        preset = auto_preset(given.get("device", Config.device))[0]
+    return Config(**{**presets(preset, given.get("task", Config.task)), **given, "preset": preset})
+
+
+def parse_config(argv=None) -> Config:
+    """argv -> validated Config (preset first, then explicit flags); exits 2 on bad input."""
+    parser = build_parser()
+    given = vars(parser.parse_args(argv))
+    try:
+        if given.get("resume"):  # the run's own config, which explicit flags may not contradict
+            saved = load_checkpoint(Path(given["resume"]))["config"]
+            if "logdir" in given and Path(given["logdir"]).resolve() != Path(given["resume"]).resolve():
+                raise ValueError(f"--resume {given['resume']} continues the run in its own directory; "
+                                 f"drop --logdir {given['logdir']}")
+            clash = [f"--{k.replace('_', '-')} {v} (the run has {saved.get(k)})" for k, v in given.items()
+                     if k not in RESUMABLE_CHANGES + ("logdir",) and saved.get(k) != v]
+            if clash:
+                raise ValueError(f"--resume {given['resume']}: {', '.join(clash)}; only "
+                                 f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE_CHANGES[1:])} may change")
+            cfg = Config(**{**saved, **given, "logdir": given["resume"]})
+        else:
+            cfg = new_config(given)
+        validate(cfg)
+    except ValueError as e:
+        parser.error(str(e))
+    return cfg
+
+
+def main(argv=None) -> int:
+    cfg = parse_config(argv)
+    note = ""
+    if not cfg.resume and "preset" not in vars(build_parser().parse_args(argv)):  # auto by default
+        note = f" (auto: {auto_preset(cfg.device)[1]})"
+    try:
+        summary = train(cfg, preset_note=note)
+    except ValueError as e:  # bad input found while loading (videos): nothing of the run was written
+        print(f"c2rl: error: {e}", file=sys.stderr)
+        return 2
+    except NonFiniteLoss as e:
+        print(f"c2rl: error: {e}", file=sys.stderr)
+        return 3
+    except Interrupted as e:
+        print(f"c2rl: interrupted by {e}", file=sys.stderr)
+        return 130
+    if summary.get("already_finished"):
+        print(f"c2rl: {summary['logdir']} already finished its {summary['env_steps']} env steps")
+        return 0
+    print(f"c2rl: done | eval_return {summary['eval_return']:.1f} | {summary['env_steps']} env steps | "
+          f"{summary['seconds'] / 60:.1f} min | {summary['logdir']}")
+    return 0
+
+# --- appendix: run directory and resume -----------------------------------------------------------
+
+RESUMABLE_CHANGES = ("resume", "steps", "device", "threads", "allow_missing_episodes")  # may differ from the checkpoint
+
+
+def default_logdir(cfg: Config) -> Path:
+    return Path("runs") / f"{cfg.task}__{cfg.method}__seed{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def atomic_write(path: Path, write):
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def save_episode(directory: Path, index: int, episode: dict):
+    """episodes/{index:06d}-{steps}.npz, compressed uint8 frames; temp file + os.replace."""
+    name = f"{index:06d}-{len(episode['reward']) - 1}.npz"
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, obs=episode["obs"], action=episode["action"], reward=episode["reward"])
+    atomic_write(directory / name, write)
+
+
+def episode_files(directory: Path) -> list[tuple[int, Path]]:
+    return sorted((int(p.name.split("-")[0]), p) for p in directory.glob("[0-9]*-[0-9]*.npz"))
+
+
+def load_checkpoint(run_dir: Path, prefix: str = "--resume ") -> dict:
+    """checkpoints/latest.pt of a run directory, or ValueError with one line (prefix + run_dir: why)."""
+    path = Path(run_dir) / "checkpoints" / "latest.pt"
+    where = f"{prefix}{run_dir}"
+    if not path.exists():
+        what = "not a c2rl run directory" if not (Path(run_dir) / "config.json").exists() else "no checkpoint"
+        raise ValueError(f"{where}: {what} (no {path})")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt["config"], ckpt["agent"], ckpt["counters"]
+    except Exception as e:
+        raise ValueError(f"{where}: checkpoint {path} is unreadable ({type(e).__name__})") from None
+    unknown = sorted(set(ckpt["config"]) - {f.name for f in dataclasses.fields(Config)})
+    if unknown:
+        raise ValueError(f"{where}: the checkpoint was written by another version of c2rl "
+                         f"(unknown settings: {', '.join(unknown)})")
+    return ckpt
 
 
 class RunDir:
@@ -1244,6 +1287,109 @@ def record_provenance(path: Path, env_steps: int, run_info: dict):
     atomic_write(path, lambda tmp: tmp.write_text(json.dumps({"runs": runs + [entry]}, indent=1)))
 
 
+def open_run(cfg: Config, quiet: bool):
+    """Everything before the loop: checks, the environments, the agent, the measured costs, and a
+    restored checkpoint when resuming -> (cfg with its precision, run, rundir, update_s, step_s, why
+    that precision); a resumed run that had already finished keeps counters["finished"] set."""
+    validate(cfg)
+    device = resolve_device(cfg.device)
+    precision, why_precision = resolve_precision(cfg.precision, device)
+    cfg = dataclasses.replace(cfg, precision=precision)  # config.json records what ran
+    rundir = RunDir(cfg)  # before anything is written: a bad directory leaves everything as it was
+    keep_freed_memory()
+    torch.set_num_threads(cfg.threads or cpu_cores())
+    seed_everything(cfg.seed, cfg.deterministic)
+    backgrounds = {"train": None, "test": None}
+    if cfg.background == "natural":  # before anything is written: a bad video directory leaves no run
+        import natural_bg
+        backgrounds = {split: natural_bg.load_source(cfg.video_dir or None, cfg.image_size, split,
+                                                     grayscale=cfg.bg_grayscale, quiet=quiet)
+                       for split in ("train", "test")}
+    run = Run(cfg, device, backgrounds)
+    update_s, step_s = measure_costs(run, cfg, device)
+    rundir.prepare()
+    if rundir.ckpt is not None:
+        try:
+            run.load_state_dict(rundir.ckpt)
+        except (RuntimeError, KeyError, ValueError) as e:
+            raise ValueError(f"--resume {rundir.path}: the checkpoint does not fit this version's model "
+                             f"({str(e).splitlines()[0][:120]})") from None
+        if run.counters["finished"] and run.counters["env_steps"] >= cfg.steps:
+            return cfg, run, rundir, update_s, step_s, why_precision  # nothing to do, nothing changed
+        stored = rundir.stored_episodes(run.counters["episodes"], cfg.allow_missing_episodes)
+        rundir.set_aside_after(run.counters)  # only now, with everything the resume needs in hand
+        for ep in stored:
+            run.replay.add(ep)
+        run.counters["finished"] = False
+    else:
+        rundir.checkpoint(run, None, 0.0)  # from the first moment on, the directory resumes
+    (rundir.path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
+    record_provenance(rundir.path / "run.json", run.counters["env_steps"], provenance(device, precision))
+    return cfg, run, rundir, update_s, step_s, why_precision
+
+# --- appendix: signals ----------------------------------------------------------------------------
+
+class Interrupted(Exception):
+    pass
+
+
+def _interrupt(signum, frame):
+    raise Interrupted(signal.Signals(signum).name)
+
+# --- appendix: logging, progress and ETA ----------------------------------------------------------
+
+class Logger:
+    """metrics.jsonl rows (every row carries env_steps), a one-line console summary, and TensorBoard
+    events (charts/..., losses/...) when tensorboard is installed."""
+
+    def __init__(self, logdir: Path, quiet: bool = False, cfg: Config | None = None):
+        self.path, self.quiet, self.tb, self.pending = logdir / "metrics.jsonl", quiet, None, []
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            self.tb = SummaryWriter(str(logdir))
+            if cfg is not None:
+                table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(cfg).items())
+                self.tb.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        except ImportError:
+            pass
+
+    def write(self, row: dict, echo=None):
+        row = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        self.pending.append(row)
+        if echo and not self.quiet:
+            echo(" | ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                            for k, v in row.items()))
+
+    def flush_tensorboard(self):
+        """Hand the rows written since the last checkpoint to TensorBoard: rows that a resume sets
+        aside never reach it, so each step appears once."""
+        if self.tb is not None:
+            for row in self.pending:
+                for k, v in row.items():
+                    if k != "env_steps" and isinstance(v, (int, float)):
+                        tag = f"losses/{k[5:]}" if k.startswith("loss_") else f"charts/{k}"
+                        self.tb.add_scalar(tag, v, row["env_steps"])
+            self.tb.flush()
+        self.pending = []
+
+    def close(self):
+        if self.tb is not None:
+            self.tb.close()
+
+
+def write_video(path: Path, frames: np.ndarray, fps: int = 25):
+    """uint8 [T, H, W, 3] -> mp4 (imageio-ffmpeg), shown at 4x size."""
+    import imageio_ffmpeg
+    frames = frames.repeat(4, 1).repeat(4, 2)
+    writer = imageio_ffmpeg.write_frames(str(path), frames.shape[2:0:-1], fps=fps, quality=7)
+    writer.send(None)
+    for frame in frames:
+        writer.send(np.ascontiguousarray(frame))
+    writer.close()
+
+
 def eta_seconds(c: Config, env_steps: int, evals_done: int, update_s: float, step_s: float) -> float:
     """Seconds left: the updates, collection and evaluation episodes still to come, at the measured
     seconds per update and per acting step."""
@@ -1298,230 +1444,77 @@ def measure_costs(run: Run, cfg: Config, device) -> tuple[float, float]:
     return wm_s + beh_s, (time.perf_counter() - t0) / 5
 
 
-def open_run(cfg: Config, quiet: bool):
-    """Everything before the loop: checks, the environments, the agent, the measured costs, and a
-    restored checkpoint when resuming -> (cfg with its precision, run, rundir, update_s, step_s, why
-    that precision); a resumed run that had already finished keeps counters["finished"] set."""
-    validate(cfg)
-    device = resolve_device(cfg.device)
-    precision, why_precision = resolve_precision(cfg.precision, device)
-    cfg = dataclasses.replace(cfg, precision=precision)  # config.json records what ran
-    rundir = RunDir(cfg)  # before anything is written: a bad directory leaves everything as it was
-    keep_freed_memory()
-    torch.set_num_threads(cfg.threads or cpu_cores())
-    seed_everything(cfg.seed, cfg.deterministic)
-    backgrounds = {"train": None, "test": None}
-    if cfg.background == "natural":  # before anything is written: a bad video directory leaves no run
-        import natural_bg
-        backgrounds = {split: natural_bg.load_source(cfg.video_dir or None, cfg.image_size, split,
-                                                     grayscale=cfg.bg_grayscale, quiet=quiet)
-                       for split in ("train", "test")}
-    run = Run(cfg, device, backgrounds)
-    update_s, step_s = measure_costs(run, cfg, device)
-    rundir.prepare()
-    if rundir.ckpt is not None:
-        try:
-            run.load_state_dict(rundir.ckpt)
-        except (RuntimeError, KeyError, ValueError) as e:
-            raise ValueError(f"--resume {rundir.path}: the checkpoint does not fit this version's model "
-                             f"({str(e).splitlines()[0][:120]})") from None
-        if run.counters["finished"] and run.counters["env_steps"] >= cfg.steps:
-            return cfg, run, rundir, update_s, step_s, why_precision  # nothing to do, nothing changed
-        stored = rundir.stored_episodes(run.counters["episodes"], cfg.allow_missing_episodes)
-        rundir.set_aside_after(run.counters)  # only now, with everything the resume needs in hand
-        for ep in stored:
-            run.replay.add(ep)
-        run.counters["finished"] = False
-    else:
-        rundir.checkpoint(run, None, 0.0)  # from the first moment on, the directory resumes
-    (rundir.path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
-    record_provenance(rundir.path / "run.json", run.counters["env_steps"], provenance(device, precision))
-    return cfg, run, rundir, update_s, step_s, why_precision
+def synthetic_batch(cfg: Config, action_dim: int, device) -> dict:
+    T, B, S = cfg.seq_len, cfg.batch_size, cfg.image_size
+    return {"obs": torch.randint(0, 256, (T, B, S, S, 3), dtype=torch.uint8, device=device),
+            "action": torch.rand(T, B, action_dim, device=device) * 2 - 1,
+            "reward": torch.rand(T, B, device=device),
+            "bins": torch.randint(0, cfg.return_bins, (T, B), device=device)}
 
 
-def train(cfg: Config, quiet: bool = False, preset_note: str = "") -> dict:
-    """Train C2RL per cfg (resuming cfg.resume when set); returns a summary (final eval return,
-    env steps, seconds, logdir). The loop is Dreamer's: prefill with random actions, then collect an
-    episode -> train every train_every env steps -> evaluate every eval_every env steps; the run
-    directory's bookkeeping is RunDir's, called at the loop's consistent points."""
-    cfg, run, rundir, update_s, step_s, why_precision = open_run(cfg, quiet)
-    if run.counters["finished"]:
-        return {"eval_return": float("nan"), "env_steps": run.counters["env_steps"], "logdir": str(rundir.path),
-                "seconds": 0.0, "already_finished": True}
-    device, log = run.device, Logger(rundir.path, quiet, cfg)
-    agent, counters = run.agent, run.counters
-
-    say = (lambda *a: None) if quiet else print
-    eta = eta_seconds(cfg, counters["env_steps"], counters["evals"], update_s, step_s)
-    say(f"c2rl: task {cfg.task} | method {cfg.method} | device {device} | preset {cfg.preset}{preset_note} | "
-        f"precision {cfg.precision} ({why_precision}) | "
-        f"{'resuming at ' + str(counters['env_steps']) + ' of ' if rundir.ckpt else ''}{cfg.steps} env steps | "
-        f"update {update_s:.2f} s | acting step {1000 * step_s:.1f} ms | ETA {eta / 3600:.1f} h | logdir {rundir.path}")
-    progress = Progress(cfg, counters["env_steps"], update_s, step_s, quiet)  # the bar below that line
-    wall0, start = counters["wall_s"], time.perf_counter()
-    wall = lambda: wall0 + time.perf_counter() - start  # carried over resumes
-
-    def evaluate() -> float:
-        row = {"env_steps": counters["env_steps"]}
-        for name, env in run.eval_envs.items():  # the held-out videos first, then the training ones
+def time_update(agent: Agent, cfg: Config, device, repeats: int = 1, warmup: int = 1) -> tuple[float, float]:
+    """Median seconds of a world-model and a behaviour update on a synthetic batch, after `warmup`
+    untimed updates; restores every parameter and RNG afterwards, so a timed run trains exactly like
+    an untimed one."""
+    saved = copy.deepcopy(agent.state_dict())
+    opts = make_optimizers(agent, cfg)
+    wm_s, beh_s = [], []
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        batch = synthetic_batch(cfg, agent.action_dim, device)
+        for _ in range(warmup + repeats):
             t0 = time.perf_counter()
-            # the extra evaluation draws from a forked torch generator: it leaves training unchanged
-            fork = name != "eval_return"
-            with torch.random.fork_rng(devices=[device] if device.type == "cuda" else [], enabled=fork):
-                episodes = [run_episode(env, agent, device, False, 0) for _ in range(cfg.eval_episodes)]
-            progress.measured(step_s=(time.perf_counter() - t0) / sum(len(e["reward"]) - 1 for e in episodes))
-            row[name] = float(np.mean([ep["reward"].sum() for ep in episodes]))
-            if name == "eval_return" and cfg.video_every and counters["evals"] % cfg.video_every == 0:
-                write_video(rundir.path / "videos" / f"eval_{counters['env_steps']:08d}.mp4", episodes[0]["obs"])
-        counters["evals"] += 1
-        log.write({**row, "wall_s": wall()}, progress.write)
-        return row["eval_return"]
+            _, post = update_world_model(agent, opts, batch, cfg)
+            sync(device); t1 = time.perf_counter()
+            update_behaviour(agent, opts, post, cfg)
+            sync(device); t2 = time.perf_counter()
+            wm_s.append(t1 - t0); beh_s.append(t2 - t1)
+    agent.load_state_dict(saved)
+    return float(np.median(wm_s[warmup:])), float(np.median(beh_s[warmup:]))
 
-    def collect() -> dict:
-        random_phase = counters["env_steps"] < cfg.prefill
-        t0 = time.perf_counter()
-        ep = run_episode(run.env, agent, device, True, cfg.expl_noise, run.explore_rng if random_phase else None)
-        if not random_phase:
-            progress.measured(step_s=(time.perf_counter() - t0) / (len(ep["reward"]) - 1))
-        save_episode(rundir.episodes, counters["episodes"], ep)
-        run.replay.add(ep)
-        counters["episodes"] += 1
-        counters["env_steps"] += (len(ep["reward"]) - 1) * cfg.action_repeat
-        log.write({"env_steps": counters["env_steps"], "train_return": float(ep["reward"].sum()),
-                   **action_stats(ep["action"][1:])})
-        return ep
 
-    def train_phase(updates: int):
-        t0 = time.perf_counter()
-        rows = [train_batch(agent, run.opts, run.replay, run.returns, cfg, device) for _ in range(updates)]
-        stacked = torch.stack([torch.stack(list(m.values())) for m in rows]).cpu()  # [U, K]
-        check_finite(stacked, list(rows[0]), counters["env_steps"])
-        progress.measured(update_s=(time.perf_counter() - t0) / updates)
-        row = dict(zip(rows[0], stacked.mean(0).tolist()))  # one host sync per phase
-        log.write({"env_steps": counters["env_steps"], **row, "r_min": run.returns.low,
-                   "r_max": run.returns.high, "fps": (counters["env_steps"] - done0) / (time.perf_counter() - start)})
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
 
-    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
-    done0, eval_return = counters["env_steps"], float("nan")
+# --- appendix: memory, threads, seeds, devices ----------------------------------------------------
+
+def keep_freed_memory():
+    """Ask glibc to serve every allocation from the heap and never give it back to the kernel
+    (M_MMAP_MAX = 0, M_TRIM_THRESHOLD = -1). Otherwise the multi-MB activations of an update are
+    fresh pages that fault in again on every update: with trimming at 1 GiB a paper-size update still
+    faulted 0.1-1 GB in on most updates; with none, the heap stops growing after ~7 updates and an
+    update faults nothing (world model 1.9 -> 1.5 s on 2 CPU cores), at the same ~3.4 GiB peak RSS.
+    A no-op where libc has no mallopt."""
     try:
-        while counters["env_steps"] < cfg.steps:
-            if run.should_eval(counters["env_steps"]):
-                eval_return = evaluate()
-                rundir.checkpoint(run, log, wall())
-            before = counters["env_steps"]
-            ep = collect()
-            if counters["env_steps"] >= cfg.prefill:
-                phases = run.should_train(counters["env_steps"])  # every train_every env steps
-                if phases:
-                    train_phase(phases * cfg.train_steps)
-            rundir.checkpoint(run, log, wall())  # a consistent point: the loop's top
-            progress.show(counters["env_steps"] - before, counters["env_steps"], counters["evals"],
-                          float(ep["reward"].sum()))
-        eval_return = evaluate()
-        counters["finished"] = True
-        rundir.checkpoint(run, log, wall())
-    except Interrupted as e:
-        # no checkpoint of a half-done phase: the last one is consistent, and a resume repeats the rest
-        raise Interrupted(f"{e} at env step {counters['env_steps']}; continue with --resume {rundir.path} "
-                          f"(from its last checkpoint)") from None
-    finally:
-        progress.close()
-        log.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return {"eval_return": eval_return, "env_steps": counters["env_steps"], "logdir": str(rundir.path),
-            "seconds": time.perf_counter() - start, "wall_s": wall()}
+        import ctypes
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-4, 0)  # M_MMAP_MAX
+        libc.mallopt(-1, -1)  # M_TRIM_THRESHOLD: -1 disables trimming
+    except (OSError, AttributeError):
+        pass
 
 
-def write_video(path: Path, frames: np.ndarray, fps: int = 25):
-    """uint8 [T, H, W, 3] -> mp4 (imageio-ffmpeg), shown at 4x size."""
-    import imageio_ffmpeg
-    frames = frames.repeat(4, 1).repeat(4, 2)
-    writer = imageio_ffmpeg.write_frames(str(path), frames.shape[2:0:-1], fps=fps, quality=7)
-    writer.send(None)
-    for frame in frames:
-        writer.send(np.ascontiguousarray(frame))
-    writer.close()
+def cpu_cores() -> int:
+    """Cores this process may run on (a container's share, not the host's count)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-# --- CLI ----------------------------------------------------------------------------------------
-
-class Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage block: the valid task list alone is long
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = Parser(
-        description="C2RL: Constrained Contrastive RL from dm_control pixels. The defaults shown "
-                    "are the paper's; --preset auto (the default) runs the paper preset on a CUDA "
-                    "device and the cpu preset on a CPU; explicit flags win over any preset.",
-        argument_default=argparse.SUPPRESS)
-    for f in dataclasses.fields(Config):
-        flag = "--" + f.name.replace("_", "-")
-        kind = {"bool": bool, "int": int, "float": float, "str": str}[f.type if isinstance(f.type, str) else f.type.__name__]
-        if kind is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=f.metadata["help"])
-        else:
-            parser.add_argument(flag, type=kind, help=f"{f.metadata['help']} (paper: {f.default})",
-                                metavar=f.name.upper() if kind is not str else "NAME")
-    return parser
+def seed_everything(seed: int, deterministic: bool):
+    torch.manual_seed(seed)
+    np.random.seed(seed)  # only third-party code reads the global generator; ours take their own
+    if deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # before cuBLAS is first used
+        # warn_only: a CUDA kernel without a deterministic version warns instead of stopping the run
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.benchmark = False
 
 
-def new_config(given: dict) -> Config:
-    """Explicit flags {name: value} over their preset (auto resolved for the device asked for)."""
-    preset = given.get("preset", Config.preset)
-    if preset == "auto":
-        preset = auto_preset(given.get("device", Config.device))[0]
-    return Config(**{**presets(preset, given.get("task", Config.task)), **given, "preset": preset})
-
-
-def parse_config(argv=None) -> Config:
-    """argv -> validated Config (preset first, then explicit flags); exits 2 on bad input."""
-    parser = build_parser()
-    given = vars(parser.parse_args(argv))
-    try:
-        if given.get("resume"):  # the run's own config, which explicit flags may not contradict
-            saved = load_checkpoint(Path(given["resume"]))["config"]
-            if "logdir" in given and Path(given["logdir"]).resolve() != Path(given["resume"]).resolve():
-                raise ValueError(f"--resume {given['resume']} continues the run in its own directory; "
-                                 f"drop --logdir {given['logdir']}")
-            clash = [f"--{k.replace('_', '-')} {v} (the run has {saved.get(k)})" for k, v in given.items()
-                     if k not in RESUMABLE_CHANGES + ("logdir",) and saved.get(k) != v]
-            if clash:
-                raise ValueError(f"--resume {given['resume']}: {', '.join(clash)}; only "
-                                 f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE_CHANGES[1:])} may change")
-            cfg = Config(**{**saved, **given, "logdir": given["resume"]})
-        else:
-            cfg = new_config(given)
-        validate(cfg)
-    except ValueError as e:
-        parser.error(str(e))
-    return cfg
-
-
-def main(argv=None) -> int:
-    cfg = parse_config(argv)
-    note = ""
-    if not cfg.resume and "preset" not in vars(build_parser().parse_args(argv)):  # auto by default
-        note = f" (auto: {auto_preset(cfg.device)[1]})"
-    try:
-        summary = train(cfg, preset_note=note)
-    except ValueError as e:  # bad input found while loading (videos): nothing of the run was written
-        print(f"c2rl: error: {e}", file=sys.stderr)
-        return 2
-    except NonFiniteLoss as e:
-        print(f"c2rl: error: {e}", file=sys.stderr)
-        return 3
-    except Interrupted as e:
-        print(f"c2rl: interrupted by {e}", file=sys.stderr)
-        return 130
-    if summary.get("already_finished"):
-        print(f"c2rl: {summary['logdir']} already finished its {summary['env_steps']} env steps")
-        return 0
-    print(f"c2rl: done | eval_return {summary['eval_return']:.1f} | {summary['env_steps']} env steps | "
-          f"{summary['seconds'] / 60:.1f} min | {summary['logdir']}")
-    return 0
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda asked for, but torch sees no CUDA device")
+    return torch.device(name)
 
 
 if __name__ == "__main__":
