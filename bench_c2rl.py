@@ -7,6 +7,7 @@ repetitions after a warm-up.
     python bench_c2rl.py --json     # one JSON object
 """
 import argparse
+import dataclasses
 import json
 import platform
 import resource
@@ -90,14 +91,15 @@ def collection_rates(task: str, fast_render: bool, device, repeats: int, steps: 
     """Agent steps/s of the collection loop (policy + environment) and of the bare environment
     (step + render, random actions): medians over `repeats` interleaved episodes of each."""
     cfg = c2rl.Config(task=task, fast_render=fast_render, plan_lr=0.0, precision="fp32")  # the plain actor
-    env = c2rl.DMCEnv(task, 0, cfg.action_repeat, steps * cfg.action_repeat, 64, 0, fast_render)
+    env = c2rl.DMCEnv.from_config(dataclasses.replace(cfg, time_limit=steps * cfg.action_repeat))
     agent = c2rl.Agent(cfg, env.action_dim).to(device)
     rng = np.random.default_rng(0)
-    c2rl.run_episode(env, agent, device, True, 0.3)  # warm-up: GL context, first kernels
+    policy = c2rl.AgentPolicy(agent, device, explore=True, noise=0.3)
+    c2rl.run_episode(env, policy)  # warm-up: GL context, first kernels
     collect, bare = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        ep = c2rl.run_episode(env, agent, device, True, 0.3)
+        ep = c2rl.run_episode(env, policy)
         collect.append((len(ep["reward"]) - 1) / (time.perf_counter() - t0))
         env.reset()
         t0 = time.perf_counter()
@@ -108,11 +110,19 @@ def collection_rates(task: str, fast_render: bool, device, repeats: int, steps: 
 
 
 def replay_bytes_per_frame() -> float:
-    env = c2rl.DMCEnv("reacher_easy", 0, 2, 200, 64, 0, True)
+    env = c2rl.DMCEnv("reacher_easy", seed=0, action_repeat=2, time_limit=200, fast_render=True)
     replay = c2rl.Replay(np.random.default_rng(0), 10)
-    replay.add(c2rl.run_episode(env, None, None, True, 0, rng=np.random.default_rng(0)))
+    replay.add(c2rl.run_episode(env, c2rl.RandomPolicy(np.random.default_rng(0), env.action_dim)))
     frames = sum(len(e["obs"]) for e in replay.episodes)
     return replay.nbytes() / frames
+
+
+def timed_precisions(device, asked_bf16: bool) -> tuple[tuple, str]:
+    """fp32 always; bf16 where the device has bf16 units or when asked -> (precisions, why not bf16)."""
+    if c2rl.resolve_precision("auto", device)[0] == "bf16" or asked_bf16:
+        return ("fp32", "bf16"), ""
+    return ("fp32",), ("bf16 not timed: this device has no bf16 units, so torch emulates it many "
+                       "times slower (--bf16 times it anyway)")
 
 
 def main():
@@ -124,6 +134,8 @@ def main():
                    help="untimed updates first (the heap stops growing after ~7 paper-size updates)")
     p.add_argument("--task", default="reacher_easy", help="task of the collection figures")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: one per core)")
+    p.add_argument("--bf16", action="store_true",
+                   help="time bf16 also where the device has no bf16 units (emulated there: many times slower)")
     p.add_argument("--profile", default=None, metavar="PRESET:PRECISION",
                    help="only print the per-operator profile of one update, e.g. paper:bf16")
     args = p.parse_args()
@@ -150,69 +162,70 @@ def main():
          "device": str(device)}
     auto, why = c2rl.resolve_precision("auto", device)
     r["precision_auto"] = f"{auto} ({why})"
+    precisions, note = timed_precisions(device, args.bf16)
+    say = (lambda *a: None) if args.json else (lambda text: print(text, flush=True))
+    show = lambda name, value, detail="": say(f"  {name:<34} {value:>16}   {detail}")
+    say(f"c2rl benchmark on {r['machine']} ({device}), medians of {args.repeats} after {args.warmup} "
+        f"warm-up updates; --precision auto: {r['precision_auto']}")
+    if note:
+        say(f"  {note}")
     for preset in ("paper", "cpu"):
-        for precision in ("fp32", "bf16"):
+        for precision in precisions:
             cfg = c2rl.Config(**{**c2rl.presets(preset, "reacher_easy"), "preset": preset, "precision": precision})
             agent = c2rl.Agent(cfg, 2).to(device)
             wm, beh = c2rl.time_update(agent, cfg, device, repeats=args.repeats, warmup=args.warmup)
             key = f"{preset}_{precision}"
             r[f"world_model_s_{key}"], r[f"behaviour_s_{key}"], r[f"update_s_{key}"] = wm, beh, wm + beh
+            show(f"update, {preset} {precision}", f"{wm + beh:.3f} s",
+                 f"world model {wm:.3f} s + behaviour {beh:.3f} s")
             del agent
         for k in ("world_model_s", "behaviour_s", "update_s"):  # what --precision auto runs
             r[f"{k}_{preset}"] = r[f"{k}_{preset}_{auto}"]
         r[f"update_gflop_{preset}"] = update_flops(cfg, device) / 1e9
-        r[f"bf16_speedup_{preset}"] = r[f"update_s_{preset}_fp32"] / r[f"update_s_{preset}_bf16"]
+        if "bf16" in precisions:
+            r[f"bf16_speedup_{preset}"] = r[f"update_s_{preset}_fp32"] / r[f"update_s_{preset}_bf16"]
+            show(f"bf16 speed-up, {preset}", f"{r[f'bf16_speedup_{preset}']:.2f}x")
     r["matmul_gflops"] = r["matmul_gflops_fp32"] = matmul_rate(device) / 1e9
-    r["matmul_gflops_bf16"] = matmul_rate(device, torch.bfloat16) / 1e9
-    for precision in ("fp32", "bf16"):
+    if "bf16" in precisions:
+        r["matmul_gflops_bf16"] = matmul_rate(device, torch.bfloat16) / 1e9
+    for precision in precisions:
         rate = r["update_gflop_paper"] / r[f"update_s_paper_{precision}"]
         r[f"update_gflops_paper_{precision}"] = rate
         r[f"update_share_of_fp32_peak_paper_{precision}"] = rate / r["matmul_gflops_fp32"]
-        r[f"update_share_of_bf16_peak_paper_{precision}"] = rate / r["matmul_gflops_bf16"]
+        if "bf16" in precisions:
+            r[f"update_share_of_bf16_peak_paper_{precision}"] = rate / r["matmul_gflops_bf16"]
+        show(f"update FLOP rate, paper {precision}", f"{rate:.0f} GFLOP/s",
+             f"{r['update_gflop_paper']:.0f} GFLOP an update; {100 * rate / r['matmul_gflops_fp32']:.0f}% of the "
+             f"{r['matmul_gflops_fp32']:.0f} GFLOP/s fp32 matmul rate"
+             + (f", {100 * rate / r['matmul_gflops_bf16']:.0f}% of the {r['matmul_gflops_bf16']:.0f} GFLOP/s bf16 rate"
+                if "bf16" in precisions else ""))
     r["update_share_of_matmul_rate_paper"] = r["update_gflop_paper"] / r["update_s_paper"] / r[f"matmul_gflops_{auto}"]
     cpu = c2rl.presets("cpu", "reacher_easy")
-    for name, kw in (("fp32", {"precision": "fp32", "plan_lr": 0.0}), ("bf16", {"precision": "bf16", "plan_lr": 0.0}),
-                     ("fp32_plan", {"precision": "fp32", "plan_lr": 0.003})):
+    acting = [("fp32", {"precision": "fp32", "plan_lr": 0.0})]
+    acting += [("bf16", {"precision": "bf16", "plan_lr": 0.0})] if "bf16" in precisions else []
+    acting += [("fp32_plan", {"precision": "fp32", "plan_lr": 0.003})]
+    for name, kw in acting:
         cfg = c2rl.Config(**{**cpu, **kw})
-        with c2rl.autocast(cfg, device.type):
+        with c2rl.autocast(cfg.precision, device.type):
             r[f"acting_ms_cpu_{name}"] = acting_ms(cfg, device, args.repeats)
+        show(f"acting step, cpu preset {name.replace('_plan', ' + plan step')}", f"{r[f'acting_ms_cpu_{name}']:.2f} ms")
     for fast in (False, True):
         collect, bare = collection_rates(args.task, fast, device, args.repeats)
         suffix = "_fast_render" if fast else ""
         r[f"collect_steps_per_s{suffix}"], r[f"env_steps_per_s{suffix}"] = collect, bare
         r[f"collect_over_env{suffix}"] = collect / bare
+        show(f"collection, {'--fast-render' if fast else 'standard render'}", f"{collect:.1f} steps/s",
+             f"bare env step+render {bare:.1f}/s, ratio {collect / bare:.2f}")
     r["replay_bytes_per_frame"] = replay_bytes_per_frame()
     r["replay_over_raw_uint8"] = r["replay_bytes_per_frame"] / (64 * 64 * 3)
+    show("replay", f"{r['replay_bytes_per_frame']:.0f} B/frame", f"{r['replay_over_raw_uint8']:.4f} x raw uint8 64x64x3")
     r["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    show("peak RSS", f"{r['peak_rss_gb']:.2f} GiB")
     if device.type == "cuda":
         r["peak_cuda_gb"] = torch.cuda.max_memory_allocated() / 2 ** 30
-
+        show("peak CUDA memory", f"{r['peak_cuda_gb']:.2f} GiB")
     if args.json:
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}))
-        return
-    print(f"c2rl benchmark on {r['machine']} ({device}), medians of {args.repeats} after {args.warmup} warm-up updates")
-    rows = [(f"update, {preset} {precision}", f"{r[f'update_s_{preset}_{precision}']:.3f} s",
-             f"world model {r[f'world_model_s_{preset}_{precision}']:.3f} s + behaviour "
-             f"{r[f'behaviour_s_{preset}_{precision}']:.3f} s")
-            for preset in ("paper", "cpu") for precision in ("fp32", "bf16")]
-    rows += [("bf16 speed-up", f"{r['bf16_speedup_paper']:.2f}x paper", f"{r['bf16_speedup_cpu']:.2f}x cpu preset; "
-              f"--precision auto: {r['precision_auto']}"),
-             ("update FLOPs, paper", f"{r['update_gflop_paper']:.0f} GFLOP",
-              f"fp32 {r['update_gflops_paper_fp32']:.0f} GFLOP/s ({100 * r['update_share_of_fp32_peak_paper_fp32']:.0f}% "
-              f"of the {r['matmul_gflops_fp32']:.0f} GFLOP/s fp32 matmul rate); bf16 "
-              f"{r['update_gflops_paper_bf16']:.0f} GFLOP/s ({100 * r['update_share_of_bf16_peak_paper_bf16']:.0f}% "
-              f"of the {r['matmul_gflops_bf16']:.0f} GFLOP/s bf16 rate)"),
-             ("acting step, cpu preset", f"{r['acting_ms_cpu_fp32']:.2f} ms",
-              f"bf16 {r['acting_ms_cpu_bf16']:.2f} ms; with the plan step (fp32) {r['acting_ms_cpu_fp32_plan']:.2f} ms"),
-            ("collection, standard render", f"{r['collect_steps_per_s']:.1f} steps/s",
-             f"bare env step+render {r['env_steps_per_s']:.1f}/s, ratio {r['collect_over_env']:.2f}"),
-            ("collection, --fast-render", f"{r['collect_steps_per_s_fast_render']:.1f} steps/s",
-             f"bare env step+render {r['env_steps_per_s_fast_render']:.1f}/s, ratio {r['collect_over_env_fast_render']:.2f}"),
-            ("replay", f"{r['replay_bytes_per_frame']:.0f} B/frame",
-             f"{r['replay_over_raw_uint8']:.4f} x raw uint8 64x64x3"),
-            ("peak RSS", f"{r['peak_rss_gb']:.2f} GiB", "")]
-    for name, value, detail in rows:
-        print(f"  {name:<34} {value:>16}   {detail}")
 
 
 if __name__ == "__main__":

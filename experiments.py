@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 from collections import defaultdict
@@ -41,16 +42,31 @@ def read_run(run_dir: Path, metrics=()) -> dict:
     config_path, metrics_path = run_dir / "config.json", run_dir / "metrics.jsonl"
     if not config_path.exists() or not metrics_path.exists():
         raise ValueError(f"{run_dir} is not a c2rl run directory (no config.json / metrics.jsonl)")
-    config = json.loads(config_path.read_text())
-    rows = [json.loads(line) for line in metrics_path.read_text().splitlines()]
+    try:
+        config = json.loads(config_path.read_text())
+        config["task"], config["method"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{config_path} is not a c2rl config ({type(e).__name__}: {e})") from None
+    text = metrics_path.read_text()
+    lines = text.splitlines()
+    if lines and not text.endswith("\n"):
+        lines.pop()  # a row still being written (or cut by a stop): not a row yet
+    rows = []
+    for number, line in enumerate(lines, 1):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            raise ValueError(f"{metrics_path} line {number} is not a JSON row: {line[:60]!r}") from None
     evals = [r for r in rows if "eval_return" in r]
     steps = np.array([r["env_steps"] for r in evals], float)
     returns = np.array([r["eval_return"] for r in evals], float)
     train_videos = np.array([r.get("eval_return_train", np.nan) for r in evals], float)
     curves = {name: (np.array([r["env_steps"] for r in rows if name in r], float),
                      np.array([r[name] for r in rows if name in r], float)) for name in ("eval_return", *metrics)}
+    last = max((r["env_steps"] for r in rows), default=0)
     return {"dir": run_dir, "config": config, "steps": steps, "returns": returns, "returns_train": train_videos,
-            "curves": curves}
+            "curves": curves, "env_steps": last, "finished": last >= config.get("steps", 0) and
+            bool(len(steps)) and steps[-1] >= last}
 
 
 def group_key(config: dict) -> tuple:
@@ -72,17 +88,21 @@ def mean_std_curve(runs: list[dict], metric: str = "eval_return") -> tuple[np.nd
 
 
 def check_out(out) -> Path:
-    """An output file's directory must exist (ValueError with one line)."""
+    """An output file's directory must exist and the file must not be a directory (ValueError with
+    one line)."""
     parent = Path(out).resolve().parent
     if not parent.is_dir():
         raise ValueError(f"--out {out}: the directory {parent} does not exist")
+    if Path(out).is_dir():
+        raise ValueError(f"--out {out} is a directory; give a file name, e.g. {Path(out) / 'curves.png'}")
     return Path(out)
 
 
 def run_groups(run_dirs: list[str], names: list[str] | None = None, metrics=("eval_return",)) -> dict:
     """{(task, curve name): [runs]}: one curve per task and method/β, or per name when `names`
     gives one per run directory (runs that share a name are seeds of one curve); a run joins when
-    it has a row of one of `metrics`."""
+    it has a row of one of `metrics`, and runs that did not reach their --steps are a curve of their
+    own, named "... unfinished"."""
     if names is not None and len(names) != len(run_dirs):
         raise ValueError(f"--names gives {len(names)} names for {len(run_dirs)} run directories")
     groups = defaultdict(list)
@@ -90,7 +110,8 @@ def run_groups(run_dirs: list[str], names: list[str] | None = None, metrics=("ev
         run = read_run(Path(d), metrics)
         if any(len(run["curves"][m][0]) for m in metrics):
             key = group_key(run["config"])
-            groups[(key[0], label(key)[len(key[0]) + 1:] if names is None else names[i])].append(run)
+            name = label(key)[len(key[0]) + 1:] if names is None else names[i]
+            groups[(key[0], name if run["finished"] else f"{name} unfinished")].append(run)
     if not groups:
         raise ValueError(f"no rows of {', '.join(metrics)} in the given run directories")
     return dict(groups)
@@ -195,8 +216,11 @@ def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, see
         raise ValueError(f"{run_dir}: analyze needs at least two stored episodes")
     episodes = []
     for _, path in files:
-        with np.load(path) as ep:
-            episodes.append({k: ep[k] for k in ("obs", "action", "reward")})
+        try:
+            with np.load(path) as ep:
+                episodes.append({k: ep[k] for k in ("obs", "action", "reward")})
+        except Exception as e:
+            raise ValueError(f"{run_dir}: episode {path.name} is unreadable ({type(e).__name__})") from None
     low, high = ckpt["return_range"]
     if not np.isfinite(low):  # never trained: the range of the stored episodes
         replay, returns = c2rl.Replay(np.random.default_rng(seed), cfg.return_window), c2rl.ReturnRange()
@@ -237,12 +261,18 @@ def similarity_experiment(task: str, episodes: int, updates: int, seed: int, pre
                           out: Path | None = None, quiet: bool = False) -> dict:
     """Offline Fig. 5a: a fixed random-policy dataset, the world model alone trained for `updates`
     steps with C2RL and with CVRL from the same seed, then Eq. 15 on the same dataset for both."""
+    if updates < 1 or episodes < 2:
+        raise ValueError(f"--updates must be >= 1 and --episodes >= 2 (pairs come from different episodes), "
+                         f"got {updates} and {episodes}")
+    if preset == "auto":  # as c2rl.py's --preset auto on this machine: the experiment runs on the CPU
+        preset = c2rl.auto_preset("cpu")[0]
     c2rl.keep_freed_memory()
-    base = {**c2rl.presets(preset, task), "task": task, "preset": preset, "seed": seed}
+    precision = c2rl.resolve_precision("auto", torch.device("cpu"))[0]
+    base = {**c2rl.presets(preset, task), "task": task, "preset": preset, "seed": seed, "precision": precision}
     cfg0 = c2rl.Config(**base)
-    env = c2rl.DMCEnv(task, seed, cfg0.action_repeat, cfg0.time_limit, cfg0.image_size, cfg0.camera, cfg0.fast_render)
-    rng = np.random.default_rng(seed)
-    data = [c2rl.run_episode(env, None, None, True, 0, rng=rng) for _ in range(episodes)]
+    env = c2rl.DMCEnv.from_config(cfg0)
+    policy = c2rl.RandomPolicy(np.random.default_rng(seed), env.action_dim)
+    data = [c2rl.run_episode(env, policy) for _ in range(episodes)]
     results, sims_by_method = {}, {}
     for method in ("c2rl", "cvrl"):
         cfg = c2rl.Config(**{**base, "method": method})
@@ -293,7 +323,10 @@ def grid(tasks, methods, betas, seeds, seed_first: bool = False) -> list[dict]:
 
 
 def run_status(run_dir: Path) -> str:
-    """'finished', 'interrupted' (a checkpoint to resume) or 'new'."""
+    """'running' (another process holds its lock), 'finished', 'interrupted' (a checkpoint to
+    resume) or 'new'."""
+    if Path(run_dir).is_dir() and c2rl.lock_holder(run_dir) is not None:
+        return "running"
     try:
         return "finished" if c2rl.load_checkpoint(run_dir)["counters"]["finished"] else "interrupted"
     except ValueError:
@@ -305,6 +338,14 @@ def command(spec: dict, root: Path, passthrough: list[str]) -> tuple[list[str], 
     status = run_status(run_dir)
     where = ["--resume", str(run_dir)] if status == "interrupted" else ["--logdir", str(run_dir)]
     return [sys.executable, str(HERE / "c2rl.py"), *spec["args"], *passthrough, *where], status
+
+
+def launch(spec: dict, root: Path, passthrough: list[str], log_path: str) -> int | str:
+    """Run one grid point as its status is when its turn comes (another sweep over the same root
+    may have run or be running it meanwhile) -> c2rl.py's exit status, or "finished" / "running"
+    when there was nothing to do."""
+    cmd, status = command(spec, root, passthrough)
+    return status if status in ("finished", "running") else run_one(cmd, log_path)
 
 
 def run_one(cmd: list[str], log_path: str) -> int:
@@ -330,6 +371,8 @@ def check_grid(tasks, methods, betas, seeds, passthrough: list[str]):
 def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], parallel: int = 1,
           ray_address: str | None = None, quiet: bool = False, seed_first: bool = False) -> dict:
     check_grid(tasks, methods, betas, seeds, passthrough)
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"--logdir {root} is a file; give a directory (one run directory per run under it)")
     root.mkdir(parents=True, exist_ok=True)
     (root / "logs").mkdir(exist_ok=True)
     if "--threads" not in passthrough:  # share the cores between concurrent runs
@@ -337,26 +380,31 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
     jobs, skipped = [], []
     for spec in grid(tasks, methods, betas, seeds, seed_first):
         cmd, status = command(spec, root, passthrough)
-        if status == "finished":
+        if status in ("finished", "running"):
             skipped.append(spec["name"])
         else:
-            jobs.append((spec["name"], cmd, str(root / "logs" / f"{spec['name']}.log"), status))
+            jobs.append((spec["name"], cmd, str(root / "logs" / f"{spec['name']}.log"), status, spec))
     say = (lambda *a: None) if quiet else print
+    running = [name for name in skipped if run_status(root / name) == "running"]
     say(f"sweep: {len(jobs)} runs to do ({sum(j[3] == 'interrupted' for j in jobs)} resumed), "
-        f"{len(skipped)} finished already, under {root}")
+        f"{len(skipped) - len(running)} finished already, {len(running)} running in another process, "
+        f"under {root}")
     if ray_address:
         import ray
         ray.init(address=None if ray_address == "local" else ray_address,
                  include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
         threads = int(passthrough[passthrough.index("--threads") + 1])
         remote = ray.remote(num_cpus=threads)(run_one)  # the run directories must be on shared storage
-        codes = ray.get([remote.remote(cmd, log) for _, cmd, log, _ in jobs])
+        codes = ray.get([remote.remote(cmd, log) for _, cmd, log, *_ in jobs])
         if ray_address == "local":
             ray.shutdown()
     else:
         with ThreadPoolExecutor(max_workers=max(1, parallel)) as pool:
-            codes = list(pool.map(lambda job: run_one(job[1], job[2]), jobs))
-    failed = [name for (name, *_), code in zip(jobs, codes) if code != 0]
+            codes = list(pool.map(lambda job: launch(job[4], root, passthrough, job[2]), jobs))
+    for (name, *_), code in zip(jobs, codes):
+        if code in ("finished", "running"):
+            say(f"sweep: {name} was {code} by another process when its turn came; left to it")
+    failed = [name for (name, *_), code in zip(jobs, codes) if code not in (0, "finished", "running")]
     for name in failed:
         say(f"sweep: {name} failed; see {root / 'logs' / (name + '.log')}")
     dirs = [root / spec["name"] for spec in grid(tasks, methods, betas, seeds)
@@ -389,11 +437,11 @@ def welch_ci(a, b, level: float = 0.95) -> tuple[float, float, float]:
 
 
 def summary_groups(run_dirs: list[Path]) -> dict:
-    """{(task, background, method, β): [runs with at least one evaluation]}."""
+    """{(task, background, method, β): [finished runs with at least one evaluation]}."""
     groups = defaultdict(list)
     for d in run_dirs:
         run = read_run(d)
-        if len(run["returns"]):
+        if len(run["returns"]) and run["finished"]:
             task, method, beta = group_key(run["config"])
             groups[(task, run["config"].get("background", "standard"), method, beta)].append(run)
     return groups
@@ -401,7 +449,8 @@ def summary_groups(run_dirs: list[Path]) -> dict:
 
 def summary_table(run_dirs: list[Path]) -> str:
     """Per task, background, method and β over seeds (mean ± std): the score (mean of the last three
-    evaluations), the best and the final evaluation; on training videos too where they were run."""
+    evaluations), the best and the final evaluation; on training videos too where they were run.
+    Runs that did not reach their --steps are left out of it and named below it."""
     groups = summary_groups(run_dirs)
     lines = ["| task | background | method | β | seeds | env steps | score (last 3) | best | final | "
              "score, training videos |", "|-|-|-|-|-|-|-|-|-|-|"]
@@ -414,6 +463,10 @@ def summary_table(run_dirs: list[Path]) -> str:
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {'-' if key[3] is None else f'{key[3]:g}'} | {len(runs)} | "
                      f"{steps} | {ms(scores)} | {ms([r['returns'].max() for r in runs])} | "
                      f"{ms([r['returns'][-1] for r in runs])} | {ms(train) if np.all(np.isfinite(train)) else '-'} |")
+    unfinished = [r for r in map(read_run, run_dirs) if not r["finished"]]
+    if unfinished:
+        lines.append("\nLeft out, unfinished: " + ", ".join(
+            f"{r['dir'].name} ({r['env_steps']} of {r['config'].get('steps')} env steps)" for r in unfinished) + ".")
     return "\n".join(lines)
 
 

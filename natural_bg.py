@@ -133,6 +133,10 @@ def source_files(path: Path | None, split: str) -> list[Path]:
     if not path.is_dir():
         raise VideoSourceError(f"--video-dir {path} is not a directory")
     presplit = (path / "train").is_dir() and (path / "test").is_dir()
+    if (path / "train").is_dir() != (path / "test").is_dir():
+        have, lack = ("train", "test") if (path / "train").is_dir() else ("test", "train")
+        raise VideoSourceError(f"--video-dir {path} has {have}/ but no {lack}/: give both splits, or put "
+                               f"the videos in {path} itself to split them by file")
     if presplit:
         path = path / split
     named = {"train": "natural_train.pkl", "test": "natural_valid.pkl"}[split]  # CVRL's file names

@@ -1,22 +1,32 @@
 """The correctness spec of c2rl.py: every equation against a slow float64 oracle, the structure
 the paper requires of the model, and small real runs of the loop.
 
-Tests are named after the equation they check (test_eq10_..., test_eq12_...)."""
+Tests are named after the equation they check (test_eq10_..., test_eq12_...) and stand in the
+order of c2rl.py: config, one section per equation, networks, world model, behaviour,
+optimisation, replay, environment, the loop, CLI; then runs and resume, natural backgrounds,
+experiments.py and bench_c2rl.py."""
 import dataclasses
 import json
 import math
 import os
 import pickle
+import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import imageio_ffmpeg
 import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
+import bench_c2rl
 import c2rl
+import experiments
+import natural_bg
 
 settings.register_profile("ci", derandomize=True, max_examples=40, deadline=None, print_blob=True)
 settings.register_profile("dev", max_examples=300, deadline=None)
@@ -27,20 +37,166 @@ HERE = Path(__file__).parent
 floats = st.floats(-10, 10, allow_nan=False, width=32)
 
 
+# --- helpers and float64 oracles, written out by hand ---------------------------------------------
+
 def tensor(values, dtype=torch.float64):
     return torch.tensor(values, dtype=dtype)
 
 
+def config(preset: str = "tiny", task: str = "reacher_easy", **kw) -> c2rl.Config:
+    """The one config builder of the tests: a preset's values, then the test's own."""
+    return c2rl.Config(**{**c2rl.presets(preset, task), "preset": preset, "task": task, **kw})
+
+
 def tiny_cfg(tmp_path, **kw) -> c2rl.Config:
-    base = c2rl.presets("tiny", kw.get("task", "reacher_easy"))
-    return c2rl.Config(**{**base, "preset": "tiny", "logdir": str(tmp_path / "run"), "threads": 2, **kw})
+    """A tiny run in tmp_path/run on two threads."""
+    return config("tiny", **{"logdir": str(tmp_path / "run"), "threads": 2, **kw})
 
 
 def read_metrics(logdir) -> list[dict]:
     return [json.loads(line) for line in (Path(logdir) / "metrics.jsonl").read_text().splitlines()]
 
 
-# --- Eq. 10: limited returns and their bins -----------------------------------------------------
+def small_agent(seed=0, method="c2rl", **kw):
+    cfg = config("tiny", method=method, **{"precision": "fp32", **kw})
+    torch.manual_seed(seed)
+    return c2rl.Agent(cfg, action_dim=2), cfg
+
+
+def small_batch(cfg, seed=0):
+    torch.manual_seed(seed)
+    return c2rl.synthetic_batch(cfg, 2, torch.device("cpu"))
+
+
+def o_elu(x):
+    return torch.where(x > 0, x, torch.exp(x) - 1)
+
+
+def o_softplus(x):
+    return torch.log(1 + torch.exp(x))
+
+
+def o_linear(layer, x):
+    y = x @ layer.weight.T
+    return y + layer.bias if layer.bias is not None else y
+
+
+def o_mlp(seq, x):
+    for m in seq:
+        x = o_linear(m, x) if isinstance(m, torch.nn.Linear) else o_elu(x)
+    return x
+
+
+def o_gru(cell, x, h):
+    """PyTorch's (and Keras' reset_after) GRU: r, z gates; n = tanh(W_n x + r ⊙ (U_n h + b))."""
+    wr, wz, wn = cell.weight_ih.chunk(3, 0)
+    ur, uz, un = cell.weight_hh.chunk(3, 0)
+    br, bz, bn = cell.bias_ih.chunk(3)
+    cr, cz, cn = cell.bias_hh.chunk(3)
+    r = torch.sigmoid(x @ wr.T + br + h @ ur.T + cr)
+    z = torch.sigmoid(x @ wz.T + bz + h @ uz.T + cz)
+    n = torch.tanh(x @ wn.T + bn + r * (h @ un.T + cn))
+    return (1 - z) * n + z * h
+
+
+def o_prior(rssm, h):
+    stats = o_mlp(rssm.prior_net, h)
+    return stats[:, :rssm.stoch], o_softplus(stats[:, rssm.stoch:]) + 0.1
+
+
+def o_img_step(rssm, h, s, a, eps):
+    """Eq. 1 imagined: h' = GRU(elu(W [s, a]), h), s' = μ(h') + σ(h') ε."""
+    h = o_gru(rssm.gru, o_elu(o_linear(rssm.img_in, torch.cat([s, a], -1))), h)
+    mean, std = o_prior(rssm, h)
+    return h, mean + std * eps
+
+
+def o_posterior(rssm, h, e):
+    stats = o_linear(rssm.post_out, o_elu(o_linear(rssm.post_deter, h) + e @ rssm.post_embed.weight.T))
+    return stats[:, :rssm.stoch], o_softplus(stats[:, rssm.stoch:]) + 0.1
+
+
+def o_actor(actor, z):
+    """Eq. 11 with Dreamer's scaling: μ = 5 tanh(μ'/5), σ = softplus(σ' + softplus⁻¹(5)) + 1e-4."""
+    out = o_mlp(actor.net, z)
+    A = out.shape[-1] // 2
+    return 5 * torch.tanh(out[:, :A] / 5), o_softplus(out[:, A:] + math.log(math.exp(5) - 1)) + 1e-4
+
+
+def o_lambda_returns(r, v, gamma, lam):
+    """Eq. 12 literally, as the weighted sum of n-step returns: V_λ(s_τ) = (1-λ) Σ_{n=1}^{K-1}
+    λ^{n-1} V^n + λ^{K-1} V^K, K = H - τ; r [H, ...] (r[τ] of τ -> τ+1), v [H+1, ...] (v[H] the
+    bootstrap)."""
+    H = r.shape[0]
+
+    def G(t, n):
+        return sum(gamma ** k * r[t + k] for k in range(n)) + gamma ** n * v[t + n]
+    return torch.stack([(1 - lam) * sum(lam ** (n - 1) * G(t, n) for n in range(1, H - t))
+                        + lam ** (H - t - 1) * G(t, H - t) for t in range(H)])
+
+
+class RecordNoise:
+    """Records every torch.randn_like draw in order, so that an oracle can replay them."""
+
+    def __init__(self, monkeypatch):
+        self.draws, real = [], torch.randn_like
+
+        def randn_like(x, *a, **k):
+            out = real(x, *a, **k)
+            self.draws.append(out.clone())
+            return out
+        monkeypatch.setattr(torch, "randn_like", randn_like)
+
+
+def o_behaviour(agent, h, s, draws, cfg, detach_actor_input=True):
+    """Eq. 11-14 literally: H imagined steps from (h, s), one actor action and one prior sample
+    per step (in the order they are drawn), rewards of τ -> τ+1, γ^τ weights, stop-gradient targets."""
+    z, draws, actor = [torch.cat([s, h], -1)], list(draws), {"mean": [], "std": [], "noise": []}
+    for t in range(cfg.horizon):
+        eps_a, eps_s = draws[2 * t], draws[2 * t + 1]
+        assert eps_a.shape == (h.shape[0], agent.action_dim) and eps_s.shape == s.shape
+        mean, std = o_actor(agent.actor, z[-1].detach() if detach_actor_input else z[-1])
+        h, s = o_img_step(agent.wm.rssm, h, s, torch.tanh(mean + std * eps_a), eps_s)
+        z.append(torch.cat([s, h], -1))
+        actor["mean"].append(mean.detach()); actor["std"].append(std.detach()); actor["noise"].append(eps_a)
+    r = torch.stack([o_mlp(agent.wm.reward, z[t + 1])[:, 0] for t in range(cfg.horizon)])  # [H, N]
+    v = torch.stack([o_mlp(agent.value, z[t])[:, 0] for t in range(cfg.horizon + 1)])  # [H+1, N]
+    R = o_lambda_returns(r, v, cfg.discount, cfg.lam)
+    w = torch.tensor([cfg.discount ** t for t in range(cfg.horizon)], dtype=R.dtype)[:, None]
+    extras = {"R": R.detach(), "v": v.detach(), **{k: torch.stack(x) for k, x in actor.items()}}  # [H, N, ...]
+    return -(w * R).mean(), (w * 0.5 * (v[:-1] - R.detach()) ** 2).mean(), torch.stack(z), extras
+
+
+def double_agent(seed=0, **kw):
+    agent, cfg = small_agent(seed, **kw)
+    return agent.double(), cfg
+
+
+def start_states(cfg, T=2, B=3, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return {"deter": torch.randn(T, B, cfg.deter_size, generator=g, dtype=torch.float64),
+            "stoch": torch.randn(T, B, cfg.stoch_size, generator=g, dtype=torch.float64)}
+
+# --- config ---------------------------------------------------------------------------------------
+
+def test_presets_override_and_explicit_flags_win():
+    cfg = c2rl.parse_config(["--preset", "tiny", "--batch-size", "5"])
+    assert cfg.batch_size == 5 and cfg.seq_len == c2rl.presets("tiny", "reacher_easy")["seq_len"]
+    assert c2rl.parse_config(["--preset", "paper"]).batch_size == 50
+    assert c2rl.parse_config(["--preset", "paper", "--task", "ball_in_cup_catch"]).return_window == 60  # Sec. 4.1
+    assert c2rl.parse_config(["--preset", "paper", "--task", "walker_walk"]).return_window == 10
+    assert c2rl.parse_config(["--preset", "cpu", "--task", "cartpole_swingup"]).action_repeat == 8
+
+
+@pytest.mark.parametrize("cuda", [False, True])
+def test_preset_auto_is_paper_on_a_cuda_device_and_cpu_elsewhere(cuda, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+    cfg = c2rl.parse_config([])
+    assert cfg.preset == ("paper" if cuda else "cpu")
+    assert cfg.batch_size == (50 if cuda else c2rl.presets("cpu", "reacher_easy")["batch_size"])
+    assert c2rl.parse_config(["--device", "cpu"]).preset == "cpu"  # the device asked for decides
+
+# --- Eq. 10: limited returns and their bins -------------------------------------------------------
 
 @given(st.lists(floats, min_size=1, max_size=40), st.integers(1, 50))
 def test_eq10_limited_returns_is_the_windowed_sum(rewards, M):
@@ -110,23 +266,7 @@ def test_eq10_return_range_is_the_running_extreme_of_every_sample_seen():
     rr.update(np.array([0.5]))
     assert (rr.low, rr.high) == (-1.0, 3.0)
 
-
-# --- Eq. 12: TD(λ) returns ----------------------------------------------------------------------
-
-def nstep_oracle(reward, value, bootstrap, gamma, lam):
-    """Eq. 12 literally: V_λ(s_τ) = (1-λ) Σ_{n=1}^{K-1} λ^{n-1} V^n + λ^{K-1} V^K, K = H - τ."""
-    H = len(reward)
-    v = list(value) + [bootstrap]
-
-    def V_n(t, n):  # n-step return from t, bootstrapped with v(s_{t+n})
-        return sum(gamma ** k * reward[t + k] for k in range(n)) + gamma ** n * v[t + n]
-
-    out = []
-    for t in range(H):
-        K = H - t
-        out.append((1 - lam) * sum(lam ** (n - 1) * V_n(t, n) for n in range(1, K)) + lam ** (K - 1) * V_n(t, K))
-    return out
-
+# --- Eq. 12: TD(λ) returns ------------------------------------------------------------------------
 
 @st.composite
 def trajectories(draw):
@@ -140,7 +280,8 @@ def trajectories(draw):
 def test_eq12_lambda_return_equals_the_weighted_sum_of_n_step_returns(traj, gamma, lam):
     reward, value, boot = traj
     out = c2rl.lambda_return(tensor(reward)[:, None], tensor(value)[:, None], tensor([boot]), gamma, lam)
-    np.testing.assert_allclose(out[:, 0].numpy(), nstep_oracle(reward, value, boot, gamma, lam),
+    want = o_lambda_returns(tensor(reward), tensor(value + [boot]), gamma, lam)
+    np.testing.assert_allclose(out[:, 0].numpy(), want.numpy(),
                                rtol=1e-9, atol=1e-7)
 
 
@@ -172,8 +313,7 @@ def test_eq12_a_discount_tensor_matches_the_float_and_each_column_is_independent
     for b in range(B):
         torch.testing.assert_close(out[:, b], c2rl.lambda_return(reward[:, b:b + 1], value[:, b:b + 1], boot[b:b + 1], gamma, lam)[:, 0])
 
-
-# --- Eq. 4 / 9: SSCL ----------------------------------------------------------------------------
+# --- Eq. 4 / 9: SSCL ------------------------------------------------------------------------------
 
 @st.composite
 def sequence_logits(draw):
@@ -236,8 +376,7 @@ def test_eq9_sscl_logits_pair_latents_and_embeddings_inside_each_sequence():
     assert flat.shape == (8, 8)
     assert flat[1 * 2 + 0, 3 * 2 + 1].item() == pytest.approx((f.g(feat[1, 0]) @ f.k(embed[3, 1])).item())
 
-
-# --- Eq. 5 / 9: DSCL ----------------------------------------------------------------------------
+# --- Eq. 5 / 9: DSCL and CVRL's InfoNCE -----------------------------------------------------------
 
 @st.composite
 def batch_logits_and_bins(draw):
@@ -304,19 +443,65 @@ def test_eq9_dscl_stays_finite_for_extreme_logits_since_the_anchor_is_its_own_po
     loss = c2rl.dscl_loss(logits, torch.tensor([0, 1]))
     assert torch.isfinite(loss) and loss.item() == pytest.approx(2e4)
 
+# --- Eq. 9: the KL term ---------------------------------------------------------------------------
 
-# --- the model's structure ----------------------------------------------------------------------
+@given(st.integers(1, 6), st.integers(0, 2**31 - 1))
+def test_eq9_kl_normal_is_kl_of_q_from_p_summed_over_dimensions(D, seed):
+    g = torch.Generator().manual_seed(seed)
+    mq, mp = torch.randn(3, D, generator=g, dtype=torch.float64), torch.randn(3, D, generator=g, dtype=torch.float64)
+    sq, sp = torch.rand(3, D, generator=g, dtype=torch.float64) + 0.1, torch.rand(3, D, generator=g, dtype=torch.float64) + 0.1
+    want = torch.distributions.kl_divergence(torch.distributions.Normal(mq, sq), torch.distributions.Normal(mp, sp)).sum(-1)
+    torch.testing.assert_close(c2rl.kl_normal(mq, sq, mp, sp), want)
+    # closed form, KL(q || p) = log σp/σq + (σq² + (μq - μp)²) / 2σp² - 1/2
+    closed = (torch.log(sp / sq) + (sq ** 2 + (mq - mp) ** 2) / (2 * sp ** 2) - 0.5).sum(-1)
+    torch.testing.assert_close(c2rl.kl_normal(mq, sq, mp, sp), closed)
 
-def small_agent(seed=0, method="c2rl", **kw):
-    cfg = c2rl.Config(**{**c2rl.presets("tiny", "reacher_easy"), "method": method, "precision": "fp32", **kw})
-    torch.manual_seed(seed)
-    return c2rl.Agent(cfg, action_dim=2), cfg
+
+def test_eq9_kl_normal_is_not_symmetric_so_the_order_is_pinned():
+    mq, sq, mp, sp = tensor([[0.0]]), tensor([[0.2]]), tensor([[1.0]]), tensor([[2.0]])
+    qp = c2rl.kl_normal(mq, sq, mp, sp).item()
+    assert qp == pytest.approx(math.log(2.0 / 0.2) + (0.04 + 1) / 8 - 0.5)
+    assert qp != pytest.approx(c2rl.kl_normal(mp, sp, mq, sq).item())
 
 
-def small_batch(cfg, seed=0):
-    torch.manual_seed(seed)
-    return c2rl.synthetic_batch(cfg, 2, torch.device("cpu"))
+def test_eq9_kl_below_free_nats_gives_no_gradient():
+    agent, cfg = small_agent(free_nats=1e6)
+    batch = small_batch(cfg)
+    _, m, _ = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
+    prior_params = list(agent.wm.rssm.prior_net.parameters())
+    grads = torch.autograd.grad(m["loss_kl"], prior_params, allow_unused=True)
+    assert all(g is None or g.abs().max() == 0 for g in grads)
 
+# --- networks -------------------------------------------------------------------------------------
+
+def test_eq1_encoder_maps_64x64_frames_to_1024_at_paper_size():
+    enc = c2rl.Encoder(32)
+    assert enc(torch.zeros(2, 3, 64, 64, 3, dtype=torch.uint8)).shape == (2, 3, 1024)
+
+
+def test_initialisation_is_keras_glorot_uniform_zero_biases_and_an_orthogonal_recurrent_kernel():
+    cfg = config("paper")
+    torch.manual_seed(0)
+    agent = c2rl.Agent(cfg, 6)
+    layers = [m for m in agent.modules() if isinstance(m, (torch.nn.Linear, torch.nn.Conv2d))]
+    assert len(layers) > 20
+    for m in layers:
+        w = m.weight.detach()
+        area = w[0, 0].numel() if w.dim() == 4 else 1
+        limit = math.sqrt(6 / (w.shape[1] * area + w.shape[0] * area))  # Glorot: U(-limit, limit)
+        assert w.abs().max() <= limit
+        if w.numel() >= 20_000:  # enough draws for the statistics of U(-limit, limit)
+            assert w.std().item() == pytest.approx(limit / math.sqrt(3), rel=0.03)
+            assert abs(w.mean().item()) < 0.02 * limit
+        assert m.bias is None or torch.all(m.bias == 0)
+    gru = agent.wm.rssm.gru
+    hh = gru.weight_hh.detach().double()  # [3·deter, deter]
+    torch.testing.assert_close(hh.T @ hh, torch.eye(cfg.deter_size, dtype=torch.float64), atol=1e-5, rtol=0)
+    limit = math.sqrt(6 / (gru.weight_ih.shape[0] + gru.weight_ih.shape[1]))
+    assert gru.weight_ih.abs().max() <= limit and gru.weight_ih.std().item() == pytest.approx(limit / math.sqrt(3), rel=0.03)
+    assert torch.all(gru.bias_ih == 0) and torch.all(gru.bias_hh == 0)
+
+# --- Eq. 1: the RSSM ------------------------------------------------------------------------------
 
 def test_eq1_posterior_at_t_depends_on_no_observation_after_t():
     agent, cfg = small_agent()
@@ -328,223 +513,6 @@ def test_eq1_posterior_at_t_depends_on_no_observation_after_t():
         (grad,) = torch.autograd.grad(post["post_mean"][t].sum() + post["stoch"][t].sum(), embed, retain_graph=True)
         assert grad[t + 1:].abs().max().item() == 0 if t + 1 < T else True
         assert grad[: t + 1].abs().sum(dim=(1, 2)).min().item() > 0  # and on every step up to t
-
-
-def test_eq1_encoder_maps_64x64_frames_to_1024_at_paper_size():
-    enc = c2rl.Encoder(32)
-    assert enc(torch.zeros(2, 3, 64, 64, 3, dtype=torch.uint8)).shape == (2, 3, 1024)
-
-
-def test_eq9_world_model_loss_is_sscl_plus_reward_nll_plus_clamped_kl_plus_beta_dscl():
-    agent, cfg = small_agent(beta=0.7)
-    batch = small_batch(cfg)
-    agent.double()
-    batch["action"], batch["reward"] = batch["action"].double(), batch["reward"].double()
-    torch.manual_seed(1)
-    loss, m, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
-    # the oracle, from the posterior states and the embeddings alone
-    T, B = batch["reward"].shape
-    e = agent.wm.encoder(batch["obs"]).detach()  # [T, B, E]
-    z = torch.cat([post["stoch"], post["deter"]], -1).detach()  # [T, B, F]
-    g1, k1 = o_mlp(agent.wm.f1.g, z), o_mlp(agent.wm.f1.k, e)  # [T, B, D]
-    seq = torch.stack([torch.stack([torch.stack([g1[i, b] @ k1[j, b] for j in range(T)]) for i in range(T)])
-                       for b in range(B)])  # [B, T, T]
-    g2, k2 = o_mlp(agent.wm.f2.g, z).reshape(T * B, -1), o_mlp(agent.wm.f2.k, e).reshape(T * B, -1)
-    sscl, dscl = sscl_oracle(seq), dscl_oracle(g2 @ k2.T, batch["bins"].reshape(-1).tolist())
-    nll = -torch.distributions.Normal(o_mlp(agent.wm.reward, z)[..., 0], 1.0).log_prob(batch["reward"]).mean().item()
-    kl = torch.distributions.kl_divergence(torch.distributions.Normal(post["post_mean"], post["post_std"]),
-                                           torch.distributions.Normal(post["prior_mean"], post["prior_std"])).sum(-1).mean().item()
-    for name, want in (("loss_sscl", sscl), ("loss_dscl", dscl), ("loss_reward", nll), ("kl", kl)):
-        assert m[name].item() == pytest.approx(want, rel=1e-9), name
-    assert loss.item() == pytest.approx(sscl + nll + max(kl, cfg.free_nats) + 0.7 * dscl, rel=1e-9)
-
-
-def test_eq9_kl_below_free_nats_gives_no_gradient():
-    agent, cfg = small_agent(free_nats=1e6)
-    batch = small_batch(cfg)
-    _, m, _ = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
-    prior_params = list(agent.wm.rssm.prior_net.parameters())
-    grads = torch.autograd.grad(m["loss_kl"], prior_params, allow_unused=True)
-    assert all(g is None or g.abs().max() == 0 for g in grads)
-
-
-def test_eq9_f_theta1_and_f_theta2_share_no_parameters():
-    agent, _ = small_agent()
-    p1 = {p.data_ptr() for p in agent.wm.f1.parameters()}
-    p2 = {p.data_ptr() for p in agent.wm.f2.parameters()}
-    assert p1 and p2 and not p1 & p2
-
-
-def test_eq9_dscl_gradient_reaches_theta2_and_the_encoder_but_not_theta1():
-    agent, cfg = small_agent()
-    batch = small_batch(cfg)
-    _, m, _ = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"],
-                                    torch.randint(0, 3, batch["bins"].shape), cfg)
-    params = {"f2": list(agent.wm.f2.parameters()), "encoder": list(agent.wm.encoder.parameters()),
-              "f1": list(agent.wm.f1.parameters())}
-    grads = {k: torch.autograd.grad(m["loss_dscl"], v, retain_graph=True, allow_unused=True) for k, v in params.items()}
-    assert all(g is not None and g.abs().sum() > 0 for g in grads["f2"])
-    assert all(g is not None and g.abs().sum() > 0 for g in grads["encoder"])
-    assert all(g is None for g in grads["f1"])
-
-
-def test_eq9_cvrl_uses_one_infonce_over_the_whole_batch_with_theta1():
-    agent, cfg = small_agent(method="cvrl")
-    batch = small_batch(cfg)
-    torch.manual_seed(3)
-    loss, m, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
-    assert "loss_dscl" not in m and "loss_sscl" not in m
-    embed = agent.wm.encoder(batch["obs"])
-    logits = c2rl.batch_logits(agent.wm.f1, c2rl.features(post), embed)
-    N = logits.shape[0]
-    torch.testing.assert_close(m["loss_cvrl"], c2rl.dscl_loss(logits, torch.arange(N)))
-    torch.testing.assert_close(loss, m["loss_cvrl"] + m["loss_reward"] + m["loss_kl"])
-
-
-def test_eq11_actor_samples_lie_in_the_action_box_and_the_mode_is_tanh_of_the_mean():
-    agent, cfg = small_agent()
-    feat = 3 * torch.randn(100, cfg.stoch_size + cfg.deter_size)
-    a = agent.actor.sample(feat)
-    assert a.shape == (100, 2) and (a.abs() <= 1).all()
-    torch.testing.assert_close(agent.actor.mode(feat),
-                               torch.tanh(o_actor(agent.actor, feat)[0]))
-
-
-def test_eq13_actor_loss_leaves_world_model_gradients_and_weights_untouched():
-    agent, cfg = small_agent()
-    opts = c2rl.make_optimizers(agent, cfg)
-    batch = small_batch(cfg)
-    _, post = c2rl.update_world_model(agent, opts, batch, cfg)
-    for p in agent.wm.parameters():
-        p.grad = None
-    before = {k: v.clone() for k, v in agent.wm.state_dict().items()}
-    actor_before = [p.clone() for p in agent.actor.parameters()]
-    c2rl.update_behaviour(agent, opts, post, cfg)
-    assert all(p.grad is None for p in agent.wm.parameters())
-    assert all(torch.equal(v, agent.wm.state_dict()[k]) for k, v in before.items())
-    assert any(not torch.equal(a, b) for a, b in zip(actor_before, agent.actor.parameters()))
-
-
-def test_eq13_actor_gradient_flows_through_the_learned_dynamics():
-    agent, cfg = small_agent()
-    batch = small_batch(cfg)
-    _, _, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
-    actor_loss, value_loss, _ = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
-    grads = torch.autograd.grad(actor_loss, list(agent.actor.parameters()), retain_graph=True)
-    assert sum(g.abs().sum() for g in grads) > 0
-    # Eq. 14 regresses stop-gradient targets: nothing of the value loss reaches the reward head
-    grads = torch.autograd.grad(value_loss, list(agent.wm.reward.parameters()), allow_unused=True)
-    assert all(g is None for g in grads)
-
-
-# --- float64 oracles of the networks, written out by hand ---------------------------------------
-
-def o_elu(x):
-    return torch.where(x > 0, x, torch.exp(x) - 1)
-
-
-def o_softplus(x):
-    return torch.log(1 + torch.exp(x))
-
-
-def o_linear(layer, x):
-    y = x @ layer.weight.T
-    return y + layer.bias if layer.bias is not None else y
-
-
-def o_mlp(seq, x):
-    for m in seq:
-        x = o_linear(m, x) if isinstance(m, torch.nn.Linear) else o_elu(x)
-    return x
-
-
-def o_gru(cell, x, h):
-    """PyTorch's (and Keras' reset_after) GRU: r, z gates; n = tanh(W_n x + r ⊙ (U_n h + b))."""
-    wr, wz, wn = cell.weight_ih.chunk(3, 0)
-    ur, uz, un = cell.weight_hh.chunk(3, 0)
-    br, bz, bn = cell.bias_ih.chunk(3)
-    cr, cz, cn = cell.bias_hh.chunk(3)
-    r = torch.sigmoid(x @ wr.T + br + h @ ur.T + cr)
-    z = torch.sigmoid(x @ wz.T + bz + h @ uz.T + cz)
-    n = torch.tanh(x @ wn.T + bn + r * (h @ un.T + cn))
-    return (1 - z) * n + z * h
-
-
-def o_prior(rssm, h):
-    stats = o_mlp(rssm.prior_net, h)
-    return stats[:, :rssm.stoch], o_softplus(stats[:, rssm.stoch:]) + 0.1
-
-
-def o_img_step(rssm, h, s, a, eps):
-    """Eq. 1 imagined: h' = GRU(elu(W [s, a]), h), s' = μ(h') + σ(h') ε."""
-    h = o_gru(rssm.gru, o_elu(o_linear(rssm.img_in, torch.cat([s, a], -1))), h)
-    mean, std = o_prior(rssm, h)
-    return h, mean + std * eps
-
-
-def o_posterior(rssm, h, e):
-    stats = o_linear(rssm.post_out, o_elu(o_linear(rssm.post_deter, h) + e @ rssm.post_embed.weight.T))
-    return stats[:, :rssm.stoch], o_softplus(stats[:, rssm.stoch:]) + 0.1
-
-
-def o_actor(actor, z):
-    """Eq. 11 with Dreamer's scaling: μ = 5 tanh(μ'/5), σ = softplus(σ' + softplus⁻¹(5)) + 1e-4."""
-    out = o_mlp(actor.net, z)
-    A = out.shape[-1] // 2
-    return 5 * torch.tanh(out[:, :A] / 5), o_softplus(out[:, A:] + math.log(math.exp(5) - 1)) + 1e-4
-
-
-def o_lambda_returns(r, v, gamma, lam):
-    """Eq. 12 as the weighted sum of n-step returns; r [H, N] (r[τ] of τ -> τ+1), v [H+1, N]."""
-    H = r.shape[0]
-
-    def G(t, n):
-        return sum(gamma ** k * r[t + k] for k in range(n)) + gamma ** n * v[t + n]
-    return torch.stack([(1 - lam) * sum(lam ** (n - 1) * G(t, n) for n in range(1, H - t))
-                        + lam ** (H - t - 1) * G(t, H - t) for t in range(H)])
-
-
-class RecordNoise:
-    """Records every torch.randn_like draw in order, so that an oracle can replay them."""
-
-    def __init__(self, monkeypatch):
-        self.draws, real = [], torch.randn_like
-
-        def randn_like(x, *a, **k):
-            out = real(x, *a, **k)
-            self.draws.append(out.clone())
-            return out
-        monkeypatch.setattr(torch, "randn_like", randn_like)
-
-
-def o_behaviour(agent, h, s, draws, cfg, detach_actor_input=True):
-    """Eq. 11-14 literally: H imagined steps from (h, s), one actor action and one prior sample
-    per step (in the order they are drawn), rewards of τ -> τ+1, γ^τ weights, stop-gradient targets."""
-    z, draws, actor = [torch.cat([s, h], -1)], list(draws), {"mean": [], "std": [], "noise": []}
-    for t in range(cfg.horizon):
-        eps_a, eps_s = draws[2 * t], draws[2 * t + 1]
-        assert eps_a.shape == (h.shape[0], agent.action_dim) and eps_s.shape == s.shape
-        mean, std = o_actor(agent.actor, z[-1].detach() if detach_actor_input else z[-1])
-        h, s = o_img_step(agent.wm.rssm, h, s, torch.tanh(mean + std * eps_a), eps_s)
-        z.append(torch.cat([s, h], -1))
-        actor["mean"].append(mean.detach()); actor["std"].append(std.detach()); actor["noise"].append(eps_a)
-    r = torch.stack([o_mlp(agent.wm.reward, z[t + 1])[:, 0] for t in range(cfg.horizon)])  # [H, N]
-    v = torch.stack([o_mlp(agent.value, z[t])[:, 0] for t in range(cfg.horizon + 1)])  # [H+1, N]
-    R = o_lambda_returns(r, v, cfg.discount, cfg.lam)
-    w = torch.tensor([cfg.discount ** t for t in range(cfg.horizon)], dtype=R.dtype)[:, None]
-    extras = {"R": R.detach(), "v": v.detach(), **{k: torch.stack(x) for k, x in actor.items()}}  # [H, N, ...]
-    return -(w * R).mean(), (w * 0.5 * (v[:-1] - R.detach()) ** 2).mean(), torch.stack(z), extras
-
-
-def double_agent(seed=0, **kw):
-    agent, cfg = small_agent(seed, **kw)
-    return agent.double(), cfg
-
-
-def start_states(cfg, T=2, B=3, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    return {"deter": torch.randn(T, B, cfg.deter_size, generator=g, dtype=torch.float64),
-            "stoch": torch.randn(T, B, cfg.stoch_size, generator=g, dtype=torch.float64)}
 
 
 def test_eq1_rssm_prior_posterior_and_img_step_match_the_hand_written_oracle(monkeypatch):
@@ -584,24 +552,86 @@ def test_eq1_observe_chains_deter_step_and_the_posterior_from_a_zero_state(monke
         for got, want in zip((post["prior_mean"][t], post["prior_std"][t]), o_prior(rssm, h)):
             torch.testing.assert_close(got, want)
 
+# --- Eq. 9: the world-model loss and the compatibility networks -----------------------------------
 
-@given(st.integers(1, 6), st.integers(0, 2**31 - 1))
-def test_eq9_kl_normal_is_kl_of_q_from_p_summed_over_dimensions(D, seed):
-    g = torch.Generator().manual_seed(seed)
-    mq, mp = torch.randn(3, D, generator=g, dtype=torch.float64), torch.randn(3, D, generator=g, dtype=torch.float64)
-    sq, sp = torch.rand(3, D, generator=g, dtype=torch.float64) + 0.1, torch.rand(3, D, generator=g, dtype=torch.float64) + 0.1
-    want = torch.distributions.kl_divergence(torch.distributions.Normal(mq, sq), torch.distributions.Normal(mp, sp)).sum(-1)
-    torch.testing.assert_close(c2rl.kl_normal(mq, sq, mp, sp), want)
-    # closed form, KL(q || p) = log σp/σq + (σq² + (μq - μp)²) / 2σp² - 1/2
-    closed = (torch.log(sp / sq) + (sq ** 2 + (mq - mp) ** 2) / (2 * sp ** 2) - 0.5).sum(-1)
-    torch.testing.assert_close(c2rl.kl_normal(mq, sq, mp, sp), closed)
+def test_eq9_world_model_loss_is_sscl_plus_reward_nll_plus_clamped_kl_plus_beta_dscl():
+    agent, cfg = small_agent(beta=0.7)
+    batch = small_batch(cfg)
+    agent.double()
+    batch["action"], batch["reward"] = batch["action"].double(), batch["reward"].double()
+    torch.manual_seed(1)
+    loss, m, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
+    # the oracle, from the posterior states and the embeddings alone
+    T, B = batch["reward"].shape
+    e = agent.wm.encoder(batch["obs"]).detach()  # [T, B, E]
+    z = torch.cat([post["stoch"], post["deter"]], -1).detach()  # [T, B, F]
+    g1, k1 = o_mlp(agent.wm.f1.g, z), o_mlp(agent.wm.f1.k, e)  # [T, B, D]
+    seq = torch.stack([torch.stack([torch.stack([g1[i, b] @ k1[j, b] for j in range(T)]) for i in range(T)])
+                       for b in range(B)])  # [B, T, T]
+    g2, k2 = o_mlp(agent.wm.f2.g, z).reshape(T * B, -1), o_mlp(agent.wm.f2.k, e).reshape(T * B, -1)
+    sscl, dscl = sscl_oracle(seq), dscl_oracle(g2 @ k2.T, batch["bins"].reshape(-1).tolist())
+    nll = -torch.distributions.Normal(o_mlp(agent.wm.reward, z)[..., 0], 1.0).log_prob(batch["reward"]).mean().item()
+    kl = torch.distributions.kl_divergence(torch.distributions.Normal(post["post_mean"], post["post_std"]),
+                                           torch.distributions.Normal(post["prior_mean"], post["prior_std"])).sum(-1).mean().item()
+    for name, want in (("loss_sscl", sscl), ("loss_dscl", dscl), ("loss_reward", nll), ("kl", kl)):
+        assert m[name].item() == pytest.approx(want, rel=1e-9), name
+    assert loss.item() == pytest.approx(sscl + nll + max(kl, cfg.free_nats) + 0.7 * dscl, rel=1e-9)
 
 
-def test_eq9_kl_normal_is_not_symmetric_so_the_order_is_pinned():
-    mq, sq, mp, sp = tensor([[0.0]]), tensor([[0.2]]), tensor([[1.0]]), tensor([[2.0]])
-    qp = c2rl.kl_normal(mq, sq, mp, sp).item()
-    assert qp == pytest.approx(math.log(2.0 / 0.2) + (0.04 + 1) / 8 - 0.5)
-    assert qp != pytest.approx(c2rl.kl_normal(mp, sp, mq, sq).item())
+def test_eq9_f_theta1_and_f_theta2_share_no_parameters():
+    agent, _ = small_agent()
+    p1 = {p.data_ptr() for p in agent.wm.f1.parameters()}
+    p2 = {p.data_ptr() for p in agent.wm.f2.parameters()}
+    assert p1 and p2 and not p1 & p2
+
+
+def test_eq9_dscl_gradient_reaches_theta2_and_the_encoder_but_not_theta1():
+    agent, cfg = small_agent()
+    batch = small_batch(cfg)
+    _, m, _ = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"],
+                                    torch.randint(0, 3, batch["bins"].shape), cfg)
+    params = {"f2": list(agent.wm.f2.parameters()), "encoder": list(agent.wm.encoder.parameters()),
+              "f1": list(agent.wm.f1.parameters())}
+    grads = {k: torch.autograd.grad(m["loss_dscl"], v, retain_graph=True, allow_unused=True) for k, v in params.items()}
+    assert all(g is not None and g.abs().sum() > 0 for g in grads["f2"])
+    assert all(g is not None and g.abs().sum() > 0 for g in grads["encoder"])
+    assert all(g is None for g in grads["f1"])
+
+
+def test_eq9_cvrl_uses_one_infonce_over_the_whole_batch_with_theta1():
+    agent, cfg = small_agent(method="cvrl")
+    batch = small_batch(cfg)
+    torch.manual_seed(3)
+    loss, m, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
+    assert "loss_dscl" not in m and "loss_sscl" not in m
+    embed = agent.wm.encoder(batch["obs"])
+    logits = c2rl.batch_logits(agent.wm.f1, c2rl.features(post["stoch"], post["deter"]), embed)
+    N = logits.shape[0]
+    torch.testing.assert_close(m["loss_cvrl"], c2rl.dscl_loss(logits, torch.arange(N)))
+    torch.testing.assert_close(loss, m["loss_cvrl"] + m["loss_reward"] + m["loss_kl"])
+
+
+def test_eq9_compatibility_networks_have_cvrls_layers_and_end_in_elu():
+    cfg = config("paper")
+    f = c2rl.WorldModel(cfg, 2).f2
+    F_, E = cfg.stoch_size + cfg.deter_size, 1024
+    widths = lambda seq: [(m.in_features, m.out_features) for m in seq if isinstance(m, torch.nn.Linear)]
+    assert widths(f.g) == [(F_, 200), (200, 200)] and widths(f.k) == [(E, 400), (400, 200)]
+    assert isinstance(f.g[-1], torch.nn.ELU) and isinstance(f.k[-1], torch.nn.ELU)
+    g, k = f.branches(100 * torch.randn(7, F_), 100 * torch.randn(7, E))
+    assert g.min() >= -1 and k.min() >= -1  # ELU outputs
+    small = c2rl.WorldModel(config("paper", compat_size=30, compat_obs_size=50), 2).f1
+    assert widths(small.g)[-1] == (30, 30) and widths(small.k) == [(1024, 50), (50, 30)]
+
+# --- Eq. 11: the actor and its diagnostics --------------------------------------------------------
+
+def test_eq11_actor_samples_lie_in_the_action_box_and_the_mode_is_tanh_of_the_mean():
+    agent, cfg = small_agent()
+    feat = 3 * torch.randn(100, cfg.stoch_size + cfg.deter_size)
+    a = agent.actor.sample(feat)
+    assert a.shape == (100, 2) and (a.abs() <= 1).all()
+    torch.testing.assert_close(agent.actor.mode(feat),
+                               torch.tanh(o_actor(agent.actor, feat)[0]))
 
 
 def test_eq11_actor_matches_the_oracle_its_mean_is_bounded_and_its_initial_std_is_5():
@@ -633,16 +663,69 @@ def test_eq11_evaluation_acts_with_tanh_of_the_mean_and_collection_samples(monke
     assert not torch.allclose(sampled, action)
 
 
-def test_evaluation_episodes_use_the_evaluation_action(tmp_path, monkeypatch):
-    real_run, real_episode, runs, episodes = c2rl.Run, c2rl.run_episode, [], []
-    monkeypatch.setattr(c2rl, "Run", lambda *a, **k: runs.append(real_run(*a, **k)) or runs[-1])
-    monkeypatch.setattr(c2rl, "run_episode", lambda env, agent, device, explore, noise, rng=None:
-                        episodes.append((env, explore, noise, rng)) or real_episode(env, agent, device, explore, noise, rng))
-    c2rl.train(tiny_cfg(tmp_path, steps=300, eval_every=200), quiet=True)
-    evals = [e for e in episodes if e[0] is runs[0].eval_env]
-    trains = [e for e in episodes if e[0] is runs[0].env]
-    assert evals and all(explore is False and noise == 0 and rng is None for _, explore, noise, rng in evals)
-    assert trains and all(explore is True for _, explore, _, _ in trains)
+def tanh_gaussian_entropy(mu, sigma):
+    """Differential entropy of a = tanh(u), u ~ N(μ, σ²), by quadrature over u in float64:
+    H(a) = H(u) + E[log(1 - tanh²u)] = ½ log(2πeσ²) - 2 E[log cosh u]."""
+    u = np.linspace(mu - 12 * sigma, mu + 12 * sigma, 400_001)
+    density = np.exp(-0.5 * ((u - mu) / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi))
+    log_cosh = np.logaddexp(u, -u) - np.log(2)
+    return 0.5 * np.log(2 * np.pi * np.e * sigma ** 2) - 2 * np.trapezoid(density * log_cosh, u)
+
+
+@pytest.mark.parametrize("mu,sigma", [(0.0, 0.5), (1.5, 1.0), (0.0, 5.0), (-3.0, 0.2)])
+def test_actor_entropy_is_a_monte_carlo_estimate_of_the_tanh_gaussians_entropy(mu, sigma):
+    g = torch.Generator().manual_seed(0)
+    n, A = 200_000, 2
+    mean, std = torch.full((n, A), mu, dtype=torch.float64), torch.full((n, A), sigma, dtype=torch.float64)
+    noise = torch.randn(n, A, generator=g, dtype=torch.float64)
+    draws = {"mean": mean, "std": std, "noise": noise, "action": torch.tanh(mean + std * noise)}
+    d = c2rl.actor_diagnostics(draws)
+    assert d["actor_entropy"].item() == pytest.approx(A * tanh_gaussian_entropy(mu, sigma), abs=0.03)
+    assert d["actor_std"].item() == pytest.approx(sigma)
+    assert d["actor_abs_mode"].item() == pytest.approx(abs(math.tanh(mu)))
+    want = 1 - torch.distributions.Normal(mu, sigma).cdf(torch.tensor(math.atanh(0.99))) \
+        + torch.distributions.Normal(mu, sigma).cdf(torch.tensor(-math.atanh(0.99)))
+    assert d["actor_saturated"].item() == pytest.approx(want.item(), abs=0.005)
+
+
+def test_actor_diagnostics_are_finite_where_the_actions_round_to_the_box_edge():
+    mean = torch.tensor([[5.0, -5.0]])  # float32: tanh(u) rounds to ±1 for |u| > 9
+    draws = {"mean": mean, "std": torch.full((1, 2), 4.0), "noise": torch.tensor([[3.0, -4.0]])}
+    draws["action"] = torch.tanh(draws["mean"] + draws["std"] * draws["noise"])
+    assert draws["action"].abs().min() == 1
+    d = c2rl.actor_diagnostics(draws)
+    assert all(torch.isfinite(v) for v in d.values()) and d["actor_saturated"] == 1
+    u = (draws["mean"] + draws["std"] * draws["noise"]).double()
+    log_gauss = (-0.5 * draws["noise"].double() ** 2 - torch.log(4.0 * torch.tensor(2 * math.pi).sqrt())).sum()
+    assert d["actor_entropy"].item() == pytest.approx(-(log_gauss + 2 * torch.log(torch.cosh(u)).sum()).item(), rel=1e-5)
+
+# --- Eq. 13-14: imagination and the behaviour losses ----------------------------------------------
+
+def test_eq13_actor_loss_leaves_world_model_gradients_and_weights_untouched():
+    agent, cfg = small_agent()
+    opts = c2rl.make_optimizers(agent, cfg)
+    batch = small_batch(cfg)
+    _, post = c2rl.update_world_model(agent, opts, batch, cfg)
+    for p in agent.wm.parameters():
+        p.grad = None
+    before = {k: v.clone() for k, v in agent.wm.state_dict().items()}
+    actor_before = [p.clone() for p in agent.actor.parameters()]
+    c2rl.update_behaviour(agent, opts, post, cfg)
+    assert all(p.grad is None for p in agent.wm.parameters())
+    assert all(torch.equal(v, agent.wm.state_dict()[k]) for k, v in before.items())
+    assert any(not torch.equal(a, b) for a, b in zip(actor_before, agent.actor.parameters()))
+
+
+def test_eq13_actor_gradient_flows_through_the_learned_dynamics():
+    agent, cfg = small_agent()
+    batch = small_batch(cfg)
+    _, _, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
+    actor_loss, value_loss, _ = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
+    grads = torch.autograd.grad(actor_loss, list(agent.actor.parameters()), retain_graph=True)
+    assert sum(g.abs().sum() for g in grads) > 0
+    # Eq. 14 regresses stop-gradient targets: nothing of the value loss reaches the reward head
+    grads = torch.autograd.grad(value_loss, list(agent.wm.reward.parameters()), allow_unused=True)
+    assert all(g is None for g in grads)
 
 
 def test_eq13_behaviour_loss_matches_the_float64_oracle_with_stop_gradient_actor_inputs(monkeypatch):
@@ -708,88 +791,7 @@ def test_eq13_the_actor_step_is_one_clipped_adam_step_on_the_oracle_gradient(mon
         step = (m / 0.1) / (torch.sqrt(v / 0.001) + eps)
         torch.testing.assert_close(new, p - lr * step)
 
-
-def tanh_gaussian_entropy(mu, sigma):
-    """Differential entropy of a = tanh(u), u ~ N(μ, σ²), by quadrature over u in float64:
-    H(a) = H(u) + E[log(1 - tanh²u)] = ½ log(2πeσ²) - 2 E[log cosh u]."""
-    u = np.linspace(mu - 12 * sigma, mu + 12 * sigma, 400_001)
-    density = np.exp(-0.5 * ((u - mu) / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi))
-    log_cosh = np.logaddexp(u, -u) - np.log(2)
-    return 0.5 * np.log(2 * np.pi * np.e * sigma ** 2) - 2 * np.trapezoid(density * log_cosh, u)
-
-
-@pytest.mark.parametrize("mu,sigma", [(0.0, 0.5), (1.5, 1.0), (0.0, 5.0), (-3.0, 0.2)])
-def test_actor_entropy_is_a_monte_carlo_estimate_of_the_tanh_gaussians_entropy(mu, sigma):
-    g = torch.Generator().manual_seed(0)
-    n, A = 200_000, 2
-    mean, std = torch.full((n, A), mu, dtype=torch.float64), torch.full((n, A), sigma, dtype=torch.float64)
-    noise = torch.randn(n, A, generator=g, dtype=torch.float64)
-    draws = {"mean": mean, "std": std, "noise": noise, "action": torch.tanh(mean + std * noise)}
-    d = c2rl.actor_diagnostics(draws)
-    assert d["actor_entropy"].item() == pytest.approx(A * tanh_gaussian_entropy(mu, sigma), abs=0.03)
-    assert d["actor_std"].item() == pytest.approx(sigma)
-    assert d["actor_abs_mode"].item() == pytest.approx(abs(math.tanh(mu)))
-    want = 1 - torch.distributions.Normal(mu, sigma).cdf(torch.tensor(math.atanh(0.99))) \
-        + torch.distributions.Normal(mu, sigma).cdf(torch.tensor(-math.atanh(0.99)))
-    assert d["actor_saturated"].item() == pytest.approx(want.item(), abs=0.005)
-
-
-def test_actor_diagnostics_are_finite_where_the_actions_round_to_the_box_edge():
-    mean = torch.tensor([[5.0, -5.0]])  # float32: tanh(u) rounds to ±1 for |u| > 9
-    draws = {"mean": mean, "std": torch.full((1, 2), 4.0), "noise": torch.tensor([[3.0, -4.0]])}
-    draws["action"] = torch.tanh(draws["mean"] + draws["std"] * draws["noise"])
-    assert draws["action"].abs().min() == 1
-    d = c2rl.actor_diagnostics(draws)
-    assert all(torch.isfinite(v) for v in d.values()) and d["actor_saturated"] == 1
-    u = (draws["mean"] + draws["std"] * draws["noise"]).double()
-    log_gauss = (-0.5 * draws["noise"].double() ** 2 - torch.log(4.0 * torch.tensor(2 * math.pi).sqrt())).sum()
-    assert d["actor_entropy"].item() == pytest.approx(-(log_gauss + 2 * torch.log(torch.cosh(u)).sum()).item(), rel=1e-5)
-
-
-def test_action_stats_of_an_episode_name_a_constant_edge_action():
-    stuck = c2rl.action_stats(np.ones((50, 1), np.float32))
-    assert stuck == {"action_mean": 1.0, "action_std": 0.0, "action_saturated": 1.0}
-    mixed = c2rl.action_stats(np.array([[-1.0, 0.5], [0.995, -0.25]], np.float32))
-    assert mixed["action_mean"] == pytest.approx(0.06125)
-    assert mixed["action_std"] == pytest.approx(np.std([-1.0, 0.5, 0.995, -0.25]))
-    assert mixed["action_saturated"] == 0.5
-
-
-def test_initialisation_is_keras_glorot_uniform_zero_biases_and_an_orthogonal_recurrent_kernel():
-    cfg = c2rl.Config(**c2rl.presets("paper", "reacher_easy"))
-    torch.manual_seed(0)
-    agent = c2rl.Agent(cfg, 6)
-    layers = [m for m in agent.modules() if isinstance(m, (torch.nn.Linear, torch.nn.Conv2d))]
-    assert len(layers) > 20
-    for m in layers:
-        w = m.weight.detach()
-        area = w[0, 0].numel() if w.dim() == 4 else 1
-        limit = math.sqrt(6 / (w.shape[1] * area + w.shape[0] * area))  # Glorot: U(-limit, limit)
-        assert w.abs().max() <= limit
-        if w.numel() >= 20_000:  # enough draws for the statistics of U(-limit, limit)
-            assert w.std().item() == pytest.approx(limit / math.sqrt(3), rel=0.03)
-            assert abs(w.mean().item()) < 0.02 * limit
-        assert m.bias is None or torch.all(m.bias == 0)
-    gru = agent.wm.rssm.gru
-    hh = gru.weight_hh.detach().double()  # [3·deter, deter]
-    torch.testing.assert_close(hh.T @ hh, torch.eye(cfg.deter_size, dtype=torch.float64), atol=1e-5, rtol=0)
-    limit = math.sqrt(6 / (gru.weight_ih.shape[0] + gru.weight_ih.shape[1]))
-    assert gru.weight_ih.abs().max() <= limit and gru.weight_ih.std().item() == pytest.approx(limit / math.sqrt(3), rel=0.03)
-    assert torch.all(gru.bias_ih == 0) and torch.all(gru.bias_hh == 0)
-
-
-def test_eq9_compatibility_networks_have_cvrls_layers_and_end_in_elu():
-    cfg = c2rl.Config(**c2rl.presets("paper", "reacher_easy"))
-    f = c2rl.WorldModel(cfg, 2).f2
-    F_, E = cfg.stoch_size + cfg.deter_size, 1024
-    widths = lambda seq: [(m.in_features, m.out_features) for m in seq if isinstance(m, torch.nn.Linear)]
-    assert widths(f.g) == [(F_, 200), (200, 200)] and widths(f.k) == [(E, 400), (400, 200)]
-    assert isinstance(f.g[-1], torch.nn.ELU) and isinstance(f.k[-1], torch.nn.ELU)
-    g, k = f.branches(100 * torch.randn(7, F_), 100 * torch.randn(7, E))
-    assert g.min() >= -1 and k.min() >= -1  # ELU outputs
-    small = c2rl.WorldModel(c2rl.Config(compat_size=30, compat_obs_size=50), 2).f1
-    assert widths(small.g)[-1] == (30, 30) and widths(small.k) == [(1024, 50), (50, 30)]
-
+# --- Sec. 3: the plan step ------------------------------------------------------------------------
 
 def imagined_first_return(agent, h, s, a0, cfg, seed, later=None):
     """Each row's λ-return of taking a0 first; `later`: the actor's later actions to replay (the
@@ -847,12 +849,11 @@ def test_sec3_acting_refines_the_actor_action_and_then_adds_the_exploration_nois
     torch.testing.assert_close(seen[0], agent.actor.mode(torch.cat([s, h], -1)))  # the plan starts at the mode
     assert not torch.allclose(evaluation, seen[0][0])
 
-
-# --- mixed precision ----------------------------------------------------------------------------
+# --- optimisation: mixed precision, no host reads -------------------------------------------------
 
 def bf16_pair():
     """One cpu-preset-width agent (small batch) and its fixed batch, for fp32 vs bf16."""
-    cfg = c2rl.Config(**{**c2rl.presets("cpu", "reacher_easy"), "batch_size": 4, "seq_len": 16, "precision": "fp32"})
+    cfg = config("cpu", batch_size=4, seq_len=16, precision="fp32")
     torch.manual_seed(0)
     agent = c2rl.Agent(cfg, 2)
     torch.manual_seed(1)
@@ -861,11 +862,11 @@ def bf16_pair():
 
 def wm_losses_and_grad(agent, cfg, batch):
     torch.manual_seed(2)
-    with c2rl.autocast(cfg, "cpu"):
+    with c2rl.autocast(cfg.precision, "cpu"):
         loss, metrics, post = c2rl.world_model_loss(agent.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
     grads = torch.autograd.grad(loss, list(agent.wm.parameters()))
     torch.manual_seed(3)
-    with c2rl.autocast(cfg, "cpu"):
+    with c2rl.autocast(cfg.precision, "cpu"):
         actor_loss, value_loss, _ = c2rl.behaviour_loss(agent.wm, agent.actor, agent.value, post, cfg)
     metrics.update(loss_actor=actor_loss, loss_value=value_loss)
     torch.manual_seed(3)
@@ -891,10 +892,10 @@ def test_bf16_losses_are_within_one_percent_of_fp32_and_the_world_model_gradient
 def test_bf16_runs_the_layers_in_bf16_and_the_scores_and_heads_in_float32():
     agent, cfg, batch = bf16_pair()
     cfg = dataclasses.replace(cfg, precision="bf16")
-    with c2rl.autocast(cfg, "cpu"):
+    with c2rl.autocast(cfg.precision, "cpu"):
         embed = agent.wm.encoder(batch["obs"])
         post = agent.wm.rssm.observe(embed, batch["action"])
-        feat = c2rl.features(post)
+        feat = c2rl.features(post["stoch"], post["deter"])
         logits = c2rl.batch_logits(agent.wm.f2, feat, embed)
         mean, std = agent.actor(feat)
     assert embed.dtype == torch.bfloat16  # convolutions in bf16
@@ -919,9 +920,10 @@ def test_precision_auto_picks_bf16_only_where_the_cpu_has_bf16_units(units, monk
     assert c2rl.resolve_precision("auto", torch.device("cpu"))[0] == ("bf16" if units else "fp32")
     assert c2rl.resolve_precision("fp32", torch.device("cpu"))[0] == "fp32"
     assert c2rl.resolve_precision("bf16", torch.device("cpu"))[0] == "bf16"
-    cfg = c2rl.Config(precision="auto")
-    with c2rl.autocast(cfg, "cpu"):
+    with c2rl.autocast(c2rl.resolve_precision("auto", torch.device("cpu"))[0], "cpu"):
         assert torch.is_autocast_enabled("cpu") == units
+    with pytest.raises(ValueError, match="resolved precision"):  # open_run resolves it, once
+        c2rl.autocast("auto", "cpu")
 
 
 @pytest.mark.parametrize("supported", [False, True])
@@ -932,7 +934,7 @@ def test_precision_auto_on_cuda_asks_the_gpu(supported, monkeypatch):
 
 def test_precision_fp32_runs_nothing_in_bf16():
     agent, cfg, batch = bf16_pair()
-    with c2rl.autocast(cfg, "cpu"):
+    with c2rl.autocast(cfg.precision, "cpu"):
         assert not torch.is_autocast_enabled("cpu")
         assert agent.wm.encoder(batch["obs"]).dtype == torch.float32
 
@@ -957,8 +959,7 @@ def test_the_update_never_reads_a_tensor_back_to_the_host(method, monkeypatch):
     monkeypatch.undo()
     assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and torch.isfinite(v) for v in metrics.values())
 
-
-# --- replay, scheduling -------------------------------------------------------------------------
+# --- replay ---------------------------------------------------------------------------------------
 
 def test_replay_sequences_come_from_one_episode_and_frames_stay_uint8():
     replay = c2rl.Replay(np.random.default_rng(0), 3)
@@ -984,36 +985,17 @@ def test_replay_draws_are_reproducible_from_its_generator():
     assert np.array_equal(draw(1), draw(1)) and not np.array_equal(draw(1), draw(2))
 
 
-def test_every_counts_due_intervals():
-    every = c2rl.Every(500)
-    assert [every(s) for s in (0, 400, 1000, 1200, 2600)] == [1, 0, 2, 0, 3]
+def test_to_device_makes_numpy_batches_time_major():
+    rng = np.random.default_rng(0)
+    sample = {"obs": rng.integers(0, 256, (3, 5, 64, 64, 3), dtype=np.uint8), "reward": rng.random((3, 5)).astype(np.float32)}
+    out = c2rl.to_device(sample, torch.device("cpu"))
+    assert out["obs"].shape == (5, 3, 64, 64, 3) and out["obs"].dtype == torch.uint8
+    for b in range(3):
+        for t in range(5):
+            assert np.array_equal(out["obs"][t, b].numpy(), sample["obs"][b, t])
+            assert out["reward"][t, b].item() == sample["reward"][b, t]
 
-
-_RSS_AFTER_FREE = """
-import os, sys, torch
-sys.path.insert(0, sys.argv[1])
-import c2rl
-if sys.argv[2] == "keep":
-    c2rl.keep_freed_memory()
-def rss_mb():
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
-before = rss_mb()
-x = torch.ones(64 * 2 ** 18)  # 64 MB, as one activation of an update
-del x
-print(rss_mb() - before)
-"""
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
-def test_kept_heap_holds_a_freed_64mb_activation_for_the_next_update():
-    def kept_mb(mode):
-        r = subprocess.run([sys.executable, "-c", _RSS_AFTER_FREE, str(HERE), mode], capture_output=True, text=True)
-        assert r.returncode == 0, r.stderr
-        return float(r.stdout)
-    assert kept_mb("default") < 16  # glibc unmaps it at once: the next update faults it in again
-    assert kept_mb("keep") > 60
-
+# --- environment ----------------------------------------------------------------------------------
 
 class FakeSuite:
     """A dm_control environment stand-in that records the actions it is stepped with."""
@@ -1032,7 +1014,7 @@ class FakeSuite:
 
 
 def fake_env(rewards, repeat, time_limit, last_at=None):
-    env = c2rl.DMCEnv("reacher_easy", 0, repeat, time_limit, 64, 0, True)
+    env = c2rl.DMCEnv("reacher_easy", seed=0, action_repeat=repeat, time_limit=time_limit, fast_render=True)
     env.env, env.low, env.high = FakeSuite(rewards, last_at), np.array([-2.0, 0.0]), np.array([2.0, 4.0])
     env.render = lambda: np.zeros((64, 64, 3), np.uint8)
     return env
@@ -1050,86 +1032,24 @@ def test_env_rescales_actions_to_the_spec_sums_rewards_over_the_repeat_and_keeps
     early = fake_env([1.0] * 9, repeat=3, time_limit=9, last_at=2)
     _, reward, done = early.step(np.zeros(2))
     assert reward == 2.0 and done and len(early.env.actions) == 2  # the episode ended inside the repeat
-    ep = c2rl.run_episode(fake_env([0.5] * 30, repeat=2, time_limit=20), None, None, True, 0, rng=np.random.default_rng(0))
+    ep = c2rl.run_episode(fake_env([0.5] * 30, repeat=2, time_limit=20), c2rl.RandomPolicy(np.random.default_rng(0), 2))
     assert len(ep["reward"]) == 11 and ep["reward"][0] == 0 and np.all(ep["reward"][1:] == 1.0)  # o_0, then 10 steps
 
 
-def test_to_device_makes_numpy_batches_time_major():
-    rng = np.random.default_rng(0)
-    sample = {"obs": rng.integers(0, 256, (3, 5, 64, 64, 3), dtype=np.uint8), "reward": rng.random((3, 5)).astype(np.float32)}
-    out = c2rl.to_device(sample, torch.device("cpu"))
-    assert out["obs"].shape == (5, 3, 64, 64, 3) and out["obs"].dtype == torch.uint8
-    for b in range(3):
-        for t in range(5):
-            assert np.array_equal(out["obs"][t, b].numpy(), sample["obs"][b, t])
-            assert out["reward"][t, b].item() == sample["reward"][b, t]
+def test_action_stats_of_an_episode_name_a_constant_edge_action():
+    stuck = c2rl.action_stats(np.ones((50, 1), np.float32))
+    assert stuck == {"action_mean": 1.0, "action_std": 0.0, "action_saturated": 1.0}
+    mixed = c2rl.action_stats(np.array([[-1.0, 0.5], [0.995, -0.25]], np.float32))
+    assert mixed["action_mean"] == pytest.approx(0.06125)
+    assert mixed["action_std"] == pytest.approx(np.std([-1.0, 0.5, 0.995, -0.25]))
+    assert mixed["action_saturated"] == 0.5
 
+# --- the training loop: small real runs -----------------------------------------------------------
 
-# --- config and CLI -----------------------------------------------------------------------------
+def test_every_counts_due_intervals():
+    every = c2rl.Every(500)
+    assert [every(s) for s in (0, 400, 1000, 1200, 2600)] == [1, 0, 2, 0, 3]
 
-def test_presets_override_and_explicit_flags_win():
-    cfg = c2rl.parse_config(["--preset", "tiny", "--batch-size", "5"])
-    assert cfg.batch_size == 5 and cfg.seq_len == c2rl.presets("tiny", "reacher_easy")["seq_len"]
-    assert c2rl.parse_config(["--preset", "paper"]).batch_size == 50
-    assert c2rl.parse_config(["--preset", "paper", "--task", "ball_in_cup_catch"]).return_window == 60  # Sec. 4.1
-    assert c2rl.parse_config(["--preset", "paper", "--task", "walker_walk"]).return_window == 10
-    assert c2rl.parse_config(["--preset", "cpu", "--task", "cartpole_swingup"]).action_repeat == 8
-
-
-@pytest.mark.parametrize("cuda", [False, True])
-def test_preset_auto_is_paper_on_a_cuda_device_and_cpu_elsewhere(cuda, monkeypatch):
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
-    cfg = c2rl.parse_config([])
-    assert cfg.preset == ("paper" if cuda else "cpu")
-    assert cfg.batch_size == (50 if cuda else c2rl.presets("cpu", "reacher_easy")["batch_size"])
-    assert c2rl.parse_config(["--device", "cpu"]).preset == "cpu"  # the device asked for decides
-
-
-def test_the_first_line_names_the_auto_preset_the_precision_and_why(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(c2rl, "cpu_has_bf16_units", lambda: False)
-    argv = ["--task", "cartpole_swingup", "--steps", "200", "--prefill", "200", "--time-limit", "200",
-            "--eval-episodes", "1", "--batch-size", "2", "--seq-len", "8", "--threads", "2",
-            "--logdir", str(tmp_path / "run")]
-    assert c2rl.main(argv) == 0
-    first = capsys.readouterr().out.splitlines()[0]
-    assert "preset cpu (auto: no CUDA device; --preset paper for the paper's sizes)" in first
-    assert "precision fp32 (the CPU has no bf16 units)" in first and "ETA" in first
-    assert json.loads((tmp_path / "run" / "config.json").read_text())["precision"] == "fp32"  # what ran
-
-
-def test_eta_counts_the_updates_and_acting_steps_still_to_come():
-    cfg = c2rl.Config(**{**c2rl.presets("cpu", "reacher_easy"), "steps": 20_000, "prefill": 5000})
-    # 15 phases of 70 updates, 20k env steps + 5 evaluations x 5 episodes x 1000 env steps, / repeat 4
-    assert c2rl.eta_seconds(cfg, 0, 0, 0.5, 0.01) == pytest.approx(15 * 70 * 0.5 + (20_000 + 25_000) / 4 * 0.01)
-    assert c2rl.eta_seconds(cfg, 20_000, 5, 0.5, 0.01) == 0
-
-
-def test_every_field_is_documented_in_help(capsys):
-    with pytest.raises(SystemExit):
-        c2rl.parse_config(["--help"])
-    out = capsys.readouterr().out
-    for f in c2rl.dataclasses.fields(c2rl.Config):
-        assert "--" + f.name.replace("_", "-") in out
-
-
-@pytest.mark.parametrize("argv", [["--task", "nonexistent"], ["--beta", "-1"], ["--return-window", "0"],
-                                  ["--return-bins", "0"], ["--batch-size", "0"], ["--preset", "huge"],
-                                  ["--deter-size", "-3"], ["--device", "tpu"]])
-def test_bad_input_exits_2_with_one_line(argv, capsys):
-    with pytest.raises(SystemExit) as e:
-        c2rl.parse_config(argv)
-    assert e.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "error" in err
-
-
-def test_cli_unknown_task_names_valid_tasks_without_traceback():
-    r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--task", "nonexistent"], capture_output=True, text=True)
-    assert r.returncode == 2
-    assert "reacher_easy" in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
-
-
-# --- small real runs ----------------------------------------------------------------------------
 
 def test_tiny_training_run_on_dm_control_logs_finite_losses_and_an_evaluation(tmp_path):
     cfg = tiny_cfg(tmp_path)
@@ -1159,6 +1079,18 @@ def test_tiny_run_trains_every_loss_row_names_its_losses_cvrl(tmp_path):
     assert rows and all(math.isfinite(r["loss_cvrl"]) and "loss_dscl" not in r for r in rows)
 
 
+def test_evaluation_episodes_use_the_evaluation_action(tmp_path, monkeypatch):
+    real_run, real_episode, runs, episodes = c2rl.Run, c2rl.run_episode, [], []
+    monkeypatch.setattr(c2rl, "Run", lambda *a, **k: runs.append(real_run(*a, **k)) or runs[-1])
+    monkeypatch.setattr(c2rl, "run_episode", lambda env, policy: episodes.append((env, policy)) or real_episode(env, policy))
+    c2rl.train(tiny_cfg(tmp_path, steps=300, eval_every=200), quiet=True)
+    evals = [p for env, p in episodes if env is runs[0].eval_envs["eval_return"]]
+    trains = [p for env, p in episodes if env is runs[0].env]
+    assert evals and all(isinstance(p, c2rl.AgentPolicy) and p.explore is False and p.noise == 0 for p in evals)
+    assert trains and all(isinstance(p, c2rl.RandomPolicy) or p.explore is True for p in trains)
+    assert any(isinstance(p, c2rl.RandomPolicy) for p in trains) and any(isinstance(p, c2rl.AgentPolicy) for p in trains)
+
+
 def test_a_non_finite_loss_stops_the_run_naming_the_loss(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(c2rl, "dscl_loss", lambda logits, bins: logits.sum() * float("nan"))
     argv = ["--preset", "tiny", "--logdir", str(tmp_path / "nan"), "--threads", "2"]
@@ -1166,145 +1098,64 @@ def test_a_non_finite_loss_stops_the_run_naming_the_loss(tmp_path, monkeypatch, 
     err = capsys.readouterr().err
     assert "error: loss_dscl" in err and "nan at update 1 " in err  # named first: the cause
 
+# --- CLI ------------------------------------------------------------------------------------------
 
-# --- natural backgrounds (natural_bg.py) --------------------------------------------------------
-
-import natural_bg  # noqa: E402
-
-
-@given(st.integers(0, 2**31 - 1), st.floats(0, 1))
-def test_natural_composite_changes_exactly_the_mask_pixels(seed, p):
-    rng = np.random.default_rng(seed)
-    frame = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
-    background = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
-    mask = rng.random((16, 16)) < p
-    before = frame.copy()
-    out = natural_bg.composite(frame, mask, background)
-    assert out.dtype == np.uint8 and np.array_equal(frame, before)  # pure
-    assert np.array_equal(out[~mask], frame[~mask])  # agent pixels byte-identical
-    assert np.array_equal(out[mask], background[mask])
+def test_every_field_is_documented_in_help(capsys):
+    with pytest.raises(SystemExit):
+        c2rl.parse_config(["--help"])
+    out = capsys.readouterr().out
+    for f in c2rl.dataclasses.fields(c2rl.Config):
+        assert "--" + f.name.replace("_", "-") in out
 
 
-@pytest.mark.parametrize("task,fraction", [("reacher_easy", 0.966), ("walker_walk", 0.927)])
-def test_natural_mask_covers_the_measured_background_fraction(task, fraction):
-    env = c2rl.DMCEnv(task, 0, 2, 1000)
-    env.reset()
-    mask = natural_bg.background_mask(env.env.physics, 64, 64)
-    assert mask.dtype == bool and mask.shape == (64, 64)
-    assert abs(mask.mean() - fraction) < 0.02
+@pytest.mark.parametrize("argv", [["--task", "nonexistent"], ["--beta", "-1"], ["--return-window", "0"],
+                                  ["--return-bins", "0"], ["--batch-size", "0"], ["--preset", "huge"],
+                                  ["--deter-size", "-3"], ["--device", "tpu"], ["--action-repeat", "0"],
+                                  ["--seed", "-1"], ["--resume", ""]])
+def test_bad_input_exits_2_with_one_line(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        c2rl.parse_config(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "error" in err
+    assert argv[0] in err  # the message names the flag
 
 
-def test_natural_default_clips_are_real_video_and_the_same_seed_gives_the_same_frames():
-    source = natural_bg.load_source(None, 64, "train", max_frames=50, quiet=True)
-    assert len(source.videos) >= 2 and all(v.dtype == np.uint8 and v.shape[1:] == (64, 64, 3) for v in source.videos)
-    assert np.diff(source.videos[0].astype(np.int16), axis=0).std() > 1  # moving footage, not a still
-
-    def frames(seed):
-        source.reset(np.random.default_rng(seed))
-        return np.stack([source.next() for _ in range(5)])
-    assert np.array_equal(frames(3), frames(3))
-    test = natural_bg.load_source(None, 64, "test", max_frames=5, quiet=True)
-    assert not any(np.array_equal(t[0], v[0]) for t in test.videos for v in source.videos)  # held out
+def test_config_of_the_wrong_type_is_one_line_naming_the_flag():
+    with pytest.raises(ValueError, match="--batch-size must be int, got '3'"):
+        c2rl.validate(config("tiny", batch_size="3"))
+    with pytest.raises(ValueError, match="--beta must be float, got True"):
+        c2rl.validate(config("tiny", beta=True))
+    c2rl.validate(config("tiny", beta=2))  # an int where a float is asked for is a float
 
 
-def test_natural_playback_advances_one_frame_per_step_and_loops():
-    frames = np.arange(3, dtype=np.uint8)[:, None, None, None] * np.ones((1, 4, 4, 3), np.uint8)
-    source = natural_bg.VideoSource([frames])
-    source.reset(np.random.default_rng(0))
-    start = source.t
-    seen = [int(source.next()[0, 0, 0]) for _ in range(7)]
-    assert seen == [(start + k) % 3 for k in range(7)]
+def test_ctrl_c_while_starting_is_one_line_and_exit_130(tmp_path):
+    proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--logdir", str(tmp_path / "r")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.5)  # torch and dm_control are still loading
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in err and "interrupted" in err
 
 
-def write_clip(path, colours, size=64):
-    import imageio_ffmpeg
-    writer = imageio_ffmpeg.write_frames(str(path), (size, size), fps=10, macro_block_size=1, quality=10)
-    writer.send(None)
-    for c in colours:
-        writer.send(np.full((size, size, 3), c, np.uint8).tobytes())
-    writer.close()
+def test_cli_unknown_task_names_valid_tasks_without_traceback():
+    r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--task", "nonexistent"], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "reacher_easy" in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
-def test_natural_decoding_a_written_clip_round_trips(tmp_path):
-    colours = [(200, 30, 30), (30, 200, 30), (30, 30, 200), (220, 220, 40)]
-    write_clip(tmp_path / "clip.mp4", colours, size=96)
-    frames = natural_bg.decode_video(tmp_path / "clip.mp4", 64, 100)
-    assert frames.shape == (4, 64, 64, 3) and frames.dtype == np.uint8  # scaled 96 -> 64 by ffmpeg
-    for frame, c in zip(frames, colours):
-        assert np.abs(frame.reshape(-1, 3).mean(0) - c).max() < 12
+def test_the_first_line_names_the_auto_preset_the_precision_and_why(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(c2rl, "cpu_has_bf16_units", lambda: False)
+    argv = ["--task", "cartpole_swingup", "--steps", "200", "--prefill", "200", "--time-limit", "200",
+            "--eval-episodes", "1", "--batch-size", "2", "--seq-len", "8", "--threads", "2",
+            "--logdir", str(tmp_path / "run")]
+    assert c2rl.main(argv) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert "preset cpu (auto: no CUDA device; --preset paper for the paper's sizes)" in first
+    assert "precision fp32 (the CPU has no bf16 units)" in first and "ETA" in first
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["precision"] == "fp32"  # what ran
 
-
-def test_natural_reads_cvrl_arrays_and_uses_the_train_test_split(tmp_path):
-    (tmp_path / "train").mkdir(); (tmp_path / "test").mkdir()
-    arr = np.random.default_rng(0).integers(0, 256, (2, 5, 3, 32, 32), dtype=np.uint8)  # (V, F, C, H, W)
-    np.save(tmp_path / "train" / "a.npy", arr)
-    np.savez(tmp_path / "test" / "b.npz", arr[:1])
-    train = natural_bg.load_source(tmp_path, 64, "train", quiet=True)
-    test = natural_bg.load_source(tmp_path, 64, "test", quiet=True)
-    assert len(train.videos) == 2 and len(test.videos) == 1
-    assert train.videos[0].shape == (5, 64, 64, 3)
-    assert np.array_equal(train.videos[0][0, ::2, ::2], np.moveaxis(arr[0, 0], 0, -1))
-
-
-def test_natural_split_of_plain_files_is_deterministic_and_disjoint(tmp_path):
-    files = [tmp_path / f"v{i}.mp4" for i in range(7)]
-    train, test = natural_bg.split_files(files, "train"), natural_bg.split_files(files, "test")
-    assert test == [tmp_path / "v4.mp4"] and sorted(train + test) == sorted(files)
-    assert natural_bg.split_files(files[::-1], "test") == test
-
-
-def test_natural_bad_inputs_are_one_clear_error(tmp_path):
-    with pytest.raises(natural_bg.VideoSourceError, match="no video"):
-        natural_bg.load_source(tmp_path, 64, "train", quiet=True)  # empty
-    with open(tmp_path / "natural_train.pkl", "wb") as f:
-        pickle.dump(np.zeros((4, 64, 64)), f)
-    with pytest.raises(natural_bg.VideoSourceError, match="videos, frames, C, H, W"):
-        natural_bg.load_source(tmp_path, 64, "train", quiet=True)
-    (tmp_path / "natural_train.pkl").unlink()
-    (tmp_path / "broken.mp4").write_bytes(b"not a video")
-    with pytest.warns(UserWarning, match="broken.mp4"), pytest.raises(natural_bg.VideoSourceError, match="broken.mp4"):
-        natural_bg.load_source(tmp_path, 64, "train", quiet=True)
-    for split in ("train", "test"):
-        (tmp_path / split).mkdir()
-        write_clip(tmp_path / split / "good.mp4", [(10, 20, 30)] * 3)
-    (tmp_path / "broken.mp4").rename(tmp_path / "train" / "broken.mp4")
-    with pytest.warns(UserWarning, match="broken.mp4"):
-        assert len(natural_bg.load_source(tmp_path, 64, "train", quiet=True).videos) == 1
-
-
-@pytest.mark.parametrize("setup", ["missing", "empty", "corrupt"])
-def test_cli_bad_video_dir_exits_2_and_writes_no_run(tmp_path, setup):
-    d = tmp_path / "videos"
-    if setup != "missing":
-        d.mkdir()
-    if setup == "corrupt":
-        (d / "x.mp4").write_bytes(b"\x00" * 100)
-    run = tmp_path / "run"
-    r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--background", "natural",
-                        "--video-dir", str(d), "--logdir", str(run)], capture_output=True, text=True)
-    assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert "error" in r.stderr.strip().splitlines()[-1]
-    assert not run.exists()
-
-
-def test_tiny_natural_run_evaluates_on_training_videos_too_without_changing_training(tmp_path):
-    kw = dict(background="natural", steps=400, eval_every=200, deterministic=True, threads=1)
-    plain, both = tiny_cfg(tmp_path / "a", **kw), tiny_cfg(tmp_path / "b", eval_train_videos=True, **kw)
-    summary = c2rl.train(plain, quiet=True)
-    assert summary["env_steps"] >= 400 and math.isfinite(summary["eval_return"])
-    c2rl.train(both, quiet=True)
-    rows_a, rows_b = rows_without_wall(plain.logdir), rows_without_wall(both.logdir)
-    evals = [r for r in rows_b if "eval_return" in r]
-    assert len(evals) == 3 and all(math.isfinite(r["eval_return_train"]) for r in evals)
-    # the extra evaluation has its own environment and playback: training is exactly the same
-    strip = lambda rows: [{k: v for k, v in r.items() if k != "eval_return_train"} for r in rows]
-    assert strip(rows_b) == rows_a
-
-
-# --- runs that survive: checkpoints, resume, determinism ----------------------------------------
-
-import signal  # noqa: E402
-import time  # noqa: E402
+# --- runs that survive: run directory, checkpoints, resume, determinism ---------------------------
 
 WALL = ("wall_s", "fps")
 
@@ -1319,7 +1170,8 @@ def c2rl_cli(*args, **kw):
 
 
 def dir_snapshot(d: Path) -> dict:
-    return {p: p.read_bytes() for p in sorted(Path(d).rglob("*")) if p.is_file()}
+    """Every file's bytes but the lock's, which names the last process that opened the run."""
+    return {p: p.read_bytes() for p in sorted(Path(d).rglob("*")) if p.is_file() and p.name != c2rl.LOCK}
 
 
 def test_run_two_tiny_cpu_runs_with_one_seed_write_identical_metrics(tmp_path):
@@ -1497,7 +1349,7 @@ def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, t
     if where == "training phase":  # in the middle of the phase that ends at env step 300
         sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
     else:  # during the evaluation at env step 400
-        sigint_on_call(monkeypatch, "run_episode", 3, only=lambda env, agent, device, explore, *a: not explore)
+        sigint_on_call(monkeypatch, "run_episode", 3, only=lambda env, policy: not getattr(policy, "explore", True))
     with pytest.raises(c2rl.Interrupted):
         c2rl.train(cfg, quiet=True)
     monkeypatch.undo()
@@ -1530,7 +1382,8 @@ def main_fails(argv, capsys, message, code=2):
     except SystemExit as e:  # a usage error, raised by the parser
         got = e.code
     assert got == code
-    err = "\n".join(line for line in capsys.readouterr().err.strip().splitlines() if "%|" not in line)  # no bars
+    err = "\n".join(line for line in capsys.readouterr().err.strip().splitlines()
+                     if "%|" not in line and line.strip())  # the progress bar's lines are not messages
     assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
     return err
 
@@ -1550,6 +1403,109 @@ def test_run_resume_with_missing_episodes_exits_2_unless_allowed(interrupted_run
     assert dir_snapshot(interrupted_run) == before
     assert c2rl.main(["--resume", str(interrupted_run), "--allow-missing-episodes"]) == 0
     assert c2rl.load_checkpoint(interrupted_run)["counters"]["finished"]
+
+
+def test_run_resume_skips_unreadable_episodes_when_allowed(interrupted_run, capsys):
+    c2rl.episode_files(interrupted_run / "episodes")[0][1].write_bytes(b"not a zip")
+    assert c2rl.main(["--resume", str(interrupted_run), "--allow-missing-episodes"]) == 0
+    assert c2rl.load_checkpoint(interrupted_run)["counters"]["finished"]
+
+
+def test_run_metrics_shorter_than_the_checkpoint_says_exit_2_unless_allowed(interrupted_run, capsys):
+    metrics = interrupted_run / "metrics.jsonl"
+    covered = c2rl.load_checkpoint(interrupted_run)["counters"]["metrics_bytes"]
+    with open(metrics, "r+b") as f:
+        f.truncate(covered - 30)  # the last covered row loses its end
+    before = dir_snapshot(interrupted_run)
+    main_fails(["--resume", interrupted_run], capsys, "fewer than")
+    assert dir_snapshot(interrupted_run) == before
+    assert c2rl.main(["--resume", str(interrupted_run), "--allow-short-metrics"]) == 0
+    rows = [json.loads(line) for line in metrics.read_text().splitlines()]  # every row whole
+    assert rows[-1]["env_steps"] == INTERRUPT_RUN["steps"] and "eval_return" in rows[-1]
+    aside = (interrupted_run / "metrics.after_checkpoint.jsonl").read_bytes()
+    assert before[metrics][before[metrics].rfind(b"\n") + 1:] in aside  # the partial row, set aside
+
+
+def test_run_resume_keeps_the_rows_it_sets_aside_when_it_cannot_write_them(interrupted_run, capsys):
+    (interrupted_run / "metrics.after_checkpoint.jsonl").mkdir()  # any write there fails
+    before = dir_snapshot(interrupted_run)
+    main_fails(["--resume", interrupted_run], capsys, "cannot set aside")
+    assert dir_snapshot(interrupted_run) == before  # metrics.jsonl not cut
+
+
+def test_run_checkpoint_whose_config_has_a_wrong_type_exits_2(interrupted_run, capsys):
+    path = interrupted_run / "checkpoints" / "latest.pt"
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["config"]["batch_size"] = "3"
+    torch.save(ckpt, path)
+    main_fails(["--resume", interrupted_run], capsys, "--batch-size must be int")
+
+
+def test_run_resume_with_precision_auto_takes_the_runs_precision(interrupted_run):
+    assert c2rl.main(["--resume", str(interrupted_run), "--precision", "auto"]) == 0
+
+
+def test_run_directory_has_one_writer_and_names_the_pid_that_holds_it(tmp_path):
+    run = tmp_path / "run"
+    first = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--steps", "1500",
+                              "--threads", "1", "--logdir", str(run)], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and c2rl.lock_holder(run) is None:
+        time.sleep(0.05)
+    assert c2rl.lock_holder(run) == first.pid
+    assert experiments.run_status(run) == "running"
+    for argv in (["--resume", run], ["--preset", "tiny", "--logdir", run]):
+        r = c2rl_cli(*argv, "--threads", 1)
+        assert r.returncode == 2 and f"PID {first.pid}" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert first.wait(timeout=300) == 0, first.stderr.read()
+    assert c2rl.lock_holder(run) is None  # the kernel drops the lock with the process
+    steps = [(r["env_steps"], tuple(sorted(r))) for r in read_metrics(run)]
+    assert len(steps) == len(set(steps))  # no row written twice
+    assert len(list(run.glob("events.out.tfevents.*"))) == 1
+
+
+def test_run_a_full_disk_is_one_line_and_the_run_resumes_to_the_same_metrics(tmp_path, monkeypatch, capsys, uninterrupted):
+    cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
+    real, calls = np.savez_compressed, [0]
+
+    def full_disk(*a, **k):  # the fourth episode finds no space left
+        calls[0] += 1
+        if calls[0] == 4:
+            raise OSError(28, "No space left on device")
+        return real(*a, **k)
+    monkeypatch.setattr(np, "savez_compressed", full_disk)
+    argv = ["--preset", "tiny", "--logdir", cfg.logdir, "--steps", "600", "--train-steps", "20",
+            "--eval-every", "200", "--deterministic", "--threads", "1"]  # INTERRUPT_RUN
+    main_fails(argv, capsys, "No space left on device")
+    monkeypatch.undo()
+    assert not list(Path(cfg.logdir, "episodes").glob("*.tmp"))  # no half-written episode left
+    assert c2rl.main(["--resume", cfg.logdir]) == 0
+    assert rows_without_wall(cfg.logdir) == uninterrupted
+
+
+def test_run_signal_while_a_video_is_written_is_exit_130_and_leaves_no_partial_mp4(tmp_path, monkeypatch, capsys):
+    def writer(path, size, **kw):  # imageio-ffmpeg's writer, as it behaves when Ctrl-C reaches ffmpeg too
+        yield
+        for i in range(1000):
+            if i == 3:
+                try:
+                    os.kill(os.getpid(), signal.SIGTERM)
+                    time.sleep(1)
+                except c2rl.Interrupted:
+                    raise OSError(32, "Broken pipe: ffmpeg stopped") from None
+            Path(path).write_bytes(b"part")
+            yield
+    monkeypatch.setattr(imageio_ffmpeg, "write_frames", writer)
+    run = tmp_path / "run"
+    got = c2rl.main(["--preset", "tiny", "--logdir", str(run), "--video-every", "1", "--threads", "1"])
+    assert got == 130
+    err = capsys.readouterr().err
+    assert "SIGTERM" in err and f"--resume {run}" in err
+    assert not list((run / "videos").iterdir())  # neither the mp4 nor its temporary file
+    monkeypatch.undo()
+    assert c2rl.main(["--resume", str(run)]) == 0
+    assert [p.suffix for p in (run / "videos").iterdir()] == [".mp4"] * 3  # at 0, 200 and 300, whole
 
 
 def test_run_checkpoint_from_another_version_exits_2(interrupted_run, capsys):
@@ -1592,7 +1548,6 @@ def test_run_a_directory_with_files_but_no_checkpoint_is_never_overwritten(tmp_p
 
 
 def test_run_unusable_run_subdirectory_exits_2_before_changing_anything(interrupted_run, capsys):
-    import shutil
     shutil.rmtree(interrupted_run / "videos")
     (interrupted_run / "videos").write_text("")  # a file where a directory must be
     before = dir_snapshot(interrupted_run)
@@ -1616,8 +1571,219 @@ def test_run_a_checkpoint_that_cannot_be_written_is_one_line_and_the_last_one_su
     assert (interrupted_run / "checkpoints" / "latest.pt").read_bytes() == before
 
 
+def test_eta_counts_the_updates_and_acting_steps_still_to_come():
+    cfg = config("cpu", steps=20_000, prefill=5000)
+    # 15 phases of 70 updates, 20k env steps + 5 evaluations x 5 episodes x 1000 env steps, / repeat 4
+    assert c2rl.eta_seconds(cfg, 0, 0, 0.5, 0.01) == pytest.approx(15 * 70 * 0.5 + (20_000 + 25_000) / 4 * 0.01)
+    assert c2rl.eta_seconds(cfg, 20_000, 5, 0.5, 0.01) == 0
+
+
+_RSS_AFTER_FREE = """
+import os, sys, torch
+sys.path.insert(0, sys.argv[1])
+import c2rl
+if sys.argv[2] == "keep":
+    c2rl.keep_freed_memory()
+def rss_mb():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+before = rss_mb()
+x = torch.ones(64 * 2 ** 18)  # 64 MB, as one activation of an update
+del x
+print(rss_mb() - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_kept_heap_holds_a_freed_64mb_activation_for_the_next_update():
+    def kept_mb(mode):
+        r = subprocess.run([sys.executable, "-c", _RSS_AFTER_FREE, str(HERE), mode], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        return float(r.stdout)
+    assert kept_mb("default") < 16  # glibc unmaps it at once: the next update faults it in again
+    assert kept_mb("keep") > 60
+
+# --- natural backgrounds (natural_bg.py) ----------------------------------------------------------
+
+def write_clip(path, colours, size=64):
+    writer = imageio_ffmpeg.write_frames(str(path), (size, size), fps=10, macro_block_size=1, quality=10)
+    writer.send(None)
+    for c in colours:
+        writer.send(np.full((size, size, 3), c, np.uint8).tobytes())
+    writer.close()
+
+
+@given(st.integers(0, 2**31 - 1), st.floats(0, 1))
+def test_natural_composite_changes_exactly_the_mask_pixels(seed, p):
+    rng = np.random.default_rng(seed)
+    frame = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    background = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    mask = rng.random((16, 16)) < p
+    before = frame.copy()
+    out = natural_bg.composite(frame, mask, background)
+    assert out.dtype == np.uint8 and np.array_equal(frame, before)  # pure
+    assert np.array_equal(out[~mask], frame[~mask])  # agent pixels byte-identical
+    assert np.array_equal(out[mask], background[mask])
+
+
+@pytest.mark.parametrize("task,fraction", [("reacher_easy", 0.966), ("walker_walk", 0.927)])
+def test_natural_mask_covers_the_measured_background_fraction(task, fraction):
+    env = c2rl.DMCEnv(task, seed=0, action_repeat=2, time_limit=1000)
+    env.reset()
+    mask = natural_bg.background_mask(env.env.physics, 64, 64)
+    assert mask.dtype == bool and mask.shape == (64, 64)
+    assert abs(mask.mean() - fraction) < 0.02
+
+
+def test_natural_default_clips_are_real_video_and_the_same_seed_gives_the_same_frames():
+    source = natural_bg.load_source(None, 64, "train", max_frames=50, quiet=True)
+    assert len(source.videos) >= 2 and all(v.dtype == np.uint8 and v.shape[1:] == (64, 64, 3) for v in source.videos)
+    assert np.diff(source.videos[0].astype(np.int16), axis=0).std() > 1  # moving footage, not a still
+
+    def frames(seed):
+        source.reset(np.random.default_rng(seed))
+        return np.stack([source.next() for _ in range(5)])
+    assert np.array_equal(frames(3), frames(3))
+    test = natural_bg.load_source(None, 64, "test", max_frames=5, quiet=True)
+    assert not any(np.array_equal(t[0], v[0]) for t in test.videos for v in source.videos)  # held out
+
+
+def test_natural_playback_advances_one_frame_per_step_and_loops():
+    frames = np.arange(3, dtype=np.uint8)[:, None, None, None] * np.ones((1, 4, 4, 3), np.uint8)
+    source = natural_bg.VideoSource([frames])
+    source.reset(np.random.default_rng(0))
+    start = source.t
+    seen = [int(source.next()[0, 0, 0]) for _ in range(7)]
+    assert seen == [(start + k) % 3 for k in range(7)]
+
+
+def test_natural_decoding_a_written_clip_round_trips(tmp_path):
+    colours = [(200, 30, 30), (30, 200, 30), (30, 30, 200), (220, 220, 40)]
+    write_clip(tmp_path / "clip.mp4", colours, size=96)
+    frames = natural_bg.decode_video(tmp_path / "clip.mp4", 64, 100)
+    assert frames.shape == (4, 64, 64, 3) and frames.dtype == np.uint8  # scaled 96 -> 64 by ffmpeg
+    for frame, c in zip(frames, colours):
+        assert np.abs(frame.reshape(-1, 3).mean(0) - c).max() < 12
+
+
+def test_natural_reads_cvrl_arrays_and_uses_the_train_test_split(tmp_path):
+    (tmp_path / "train").mkdir(); (tmp_path / "test").mkdir()
+    arr = np.random.default_rng(0).integers(0, 256, (2, 5, 3, 32, 32), dtype=np.uint8)  # (V, F, C, H, W)
+    np.save(tmp_path / "train" / "a.npy", arr)
+    np.savez(tmp_path / "test" / "b.npz", arr[:1])
+    train = natural_bg.load_source(tmp_path, 64, "train", quiet=True)
+    test = natural_bg.load_source(tmp_path, 64, "test", quiet=True)
+    assert len(train.videos) == 2 and len(test.videos) == 1
+    assert train.videos[0].shape == (5, 64, 64, 3)
+    assert np.array_equal(train.videos[0][0, ::2, ::2], np.moveaxis(arr[0, 0], 0, -1))
+
+
+def test_natural_split_of_plain_files_is_deterministic_and_disjoint(tmp_path):
+    files = [tmp_path / f"v{i}.mp4" for i in range(7)]
+    train, test = natural_bg.split_files(files, "train"), natural_bg.split_files(files, "test")
+    assert test == [tmp_path / "v4.mp4"] and sorted(train + test) == sorted(files)
+    assert natural_bg.split_files(files[::-1], "test") == test
+
+
+def test_natural_bad_inputs_are_one_clear_error(tmp_path):
+    with pytest.raises(natural_bg.VideoSourceError, match="no video"):
+        natural_bg.load_source(tmp_path, 64, "train", quiet=True)  # empty
+    with open(tmp_path / "natural_train.pkl", "wb") as f:
+        pickle.dump(np.zeros((4, 64, 64)), f)
+    with pytest.raises(natural_bg.VideoSourceError, match="videos, frames, C, H, W"):
+        natural_bg.load_source(tmp_path, 64, "train", quiet=True)
+    (tmp_path / "natural_train.pkl").unlink()
+    (tmp_path / "broken.mp4").write_bytes(b"not a video")
+    with pytest.warns(UserWarning, match="broken.mp4"), pytest.raises(natural_bg.VideoSourceError, match="broken.mp4"):
+        natural_bg.load_source(tmp_path, 64, "train", quiet=True)
+    for split in ("train", "test"):
+        (tmp_path / split).mkdir()
+        write_clip(tmp_path / split / "good.mp4", [(10, 20, 30)] * 3)
+    (tmp_path / "broken.mp4").rename(tmp_path / "train" / "broken.mp4")
+    with pytest.warns(UserWarning, match="broken.mp4"):
+        assert len(natural_bg.load_source(tmp_path, 64, "train", quiet=True).videos) == 1
+
+
+def test_natural_a_video_dir_with_one_split_says_which_is_missing(tmp_path):
+    (tmp_path / "train").mkdir()
+    write_clip(tmp_path / "train" / "a.mp4", [0, 128, 255])
+    with pytest.raises(natural_bg.VideoSourceError, match="has train/ but no test/"):
+        natural_bg.load_source(tmp_path, 64, "train", quiet=True)
+
+
+@pytest.mark.parametrize("setup", ["missing", "empty", "corrupt"])
+def test_cli_bad_video_dir_exits_2_and_writes_no_run(tmp_path, setup):
+    d = tmp_path / "videos"
+    if setup != "missing":
+        d.mkdir()
+    if setup == "corrupt":
+        (d / "x.mp4").write_bytes(b"\x00" * 100)
+    run = tmp_path / "run"
+    r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--background", "natural",
+                        "--video-dir", str(d), "--logdir", str(run)], capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "error" in r.stderr.strip().splitlines()[-1]
+    assert not run.exists()
+
+
+def test_tiny_natural_run_evaluates_on_training_videos_too_without_changing_training(tmp_path):
+    kw = dict(background="natural", steps=400, eval_every=200, deterministic=True, threads=1)
+    plain, both = tiny_cfg(tmp_path / "a", **kw), tiny_cfg(tmp_path / "b", eval_train_videos=True, **kw)
+    summary = c2rl.train(plain, quiet=True)
+    assert summary["env_steps"] >= 400 and math.isfinite(summary["eval_return"])
+    c2rl.train(both, quiet=True)
+    rows_a, rows_b = rows_without_wall(plain.logdir), rows_without_wall(both.logdir)
+    evals = [r for r in rows_b if "eval_return" in r]
+    assert len(evals) == 3 and all(math.isfinite(r["eval_return_train"]) for r in evals)
+    # the extra evaluation has its own environment and playback: training is exactly the same
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "eval_return_train"} for r in rows]
+    assert strip(rows_b) == rows_a
+
+
+def test_natural_grayscale_float_arrays_one_channel_and_the_size_limits(tmp_path):
+    rng = np.random.default_rng(0)
+    floats = rng.random((3, 6, 1, 64, 64)).astype(np.float32)  # (V, F, C=1, H, W) in [0, 1]
+    np.save(tmp_path / "f.npy", floats)
+    videos = natural_bg.load_arrays(tmp_path / "f.npy", 64, max_videos=2, max_frames=4)
+    assert len(videos) == 2 and videos[0].shape == (4, 64, 64, 3) and videos[0].dtype == np.uint8
+    want = np.clip(floats[0, :4, 0] * 255, 0, 255).astype(np.uint8)  # x 255, one channel -> three
+    for c in range(3):
+        assert np.array_equal(videos[0][..., c], want)
+    colour = rng.integers(0, 256, (1, 2, 8, 8, 3), dtype=np.uint8)
+    gray = natural_bg.VideoSource([colour[0]], grayscale=True).videos[0]
+    lum = (colour[0] @ np.array([0.299, 0.587, 0.114])).astype(np.uint8)
+    assert all(np.array_equal(gray[..., c], lum) for c in range(3))
+    source = natural_bg.load_source(tmp_path, 64, "train", max_videos=1, max_frames=2, quiet=True)
+    assert len(source.videos) == 1 and len(source.videos[0]) == 2
+
+
+def test_natural_uses_cvrls_file_names_for_the_two_splits(tmp_path):
+    arr = lambda v: np.full((1, 2, 3, 64, 64), v, np.uint8)
+    for name, value in (("natural_train.pkl", 10), ("natural_valid.pkl", 200), ("other.npy", 99)):
+        if name.endswith(".pkl"):
+            (tmp_path / name).write_bytes(pickle.dumps(arr(value)))
+        else:
+            np.save(tmp_path / name, arr(value))
+    assert natural_bg.load_source(tmp_path, 64, "train", quiet=True).videos[0].max() == 10
+    assert natural_bg.load_source(tmp_path, 64, "test", quiet=True).videos[0].max() == 200
+
+
+def test_natural_rendered_frames_hold_the_video_pixels_behind_the_agent():
+    magenta = np.zeros((3, 64, 64, 3), np.uint8)
+    magenta[..., 0], magenta[..., 2] = 255, 255  # a colour no dm_control scene has
+    env = c2rl.DMCEnv("walker_walk", seed=0, action_repeat=2, time_limit=100, fast_render=True,
+                      background=natural_bg.VideoSource([magenta]))
+    frame = env.reset()
+    is_video = np.all(frame == magenta[0], -1)
+    mask = natural_bg.background_mask(env.env.physics, 64, 64)
+    assert np.array_equal(is_video, mask)  # video exactly where the background is
+    assert 0.3 < is_video.mean() < 0.99  # and the walker in front of it
+    plain = c2rl.DMCEnv("walker_walk", seed=0, action_repeat=2, time_limit=100, fast_render=True).reset()
+    assert not np.all(plain == magenta[0], -1).any()
+
+# --- the paper's experiments (experiments.py) -----------------------------------------------------
+
 def test_messages_of_the_other_tools_explain_the_bad_input(tmp_path, capsys):
-    import experiments
     assert experiments.main(["plot", str(tmp_path), "--out", str(tmp_path / "no" / "c.png")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert experiments.main(["analyze", str(tmp_path)]) == 2
@@ -1634,17 +1800,71 @@ def test_messages_of_the_other_tools_explain_the_bad_input(tmp_path, capsys):
         natural_bg.load_arrays(tmp_path / "empty.npy", 64, 10, 10)
 
 
-def test_bench_unknown_task_is_a_usage_error_before_any_timing():
-    t0 = time.time()
-    r = subprocess.run([sys.executable, str(HERE / "bench_c2rl.py"), "--task", "nosuch"], capture_output=True, text=True)
-    assert r.returncode == 2 and "unknown task" in r.stderr and "Traceback" not in r.stderr
-    assert time.time() - t0 < 60
+def write_run(d: Path, config: dict, rows: list, tail: str = ""):
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps(config))
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + tail)
+
+
+def test_experiments_bad_files_and_arguments_are_one_line_naming_the_file(tmp_path, capsys):
+    cfg = {"task": "reacher_easy", "method": "c2rl", "beta": 1.5, "seed": 0}
+    write_run(tmp_path / "ok", cfg, [{"env_steps": 0, "eval_return": 1.0}])
+    assert experiments.main(["plot", str(tmp_path / "ok"), "--out", str(tmp_path)]) == 2
+    assert "is a directory" in capsys.readouterr().err
+    write_run(tmp_path / "broken", cfg, [{"env_steps": 0, "eval_return": 1.0}], tail='{"env_steps": 1}\n{"env_st\n')
+    assert experiments.main(["plot", str(tmp_path / "broken"), "--out", str(tmp_path / "c.png")]) == 2
+    err = capsys.readouterr().err
+    assert "broken/metrics.jsonl line 3" in err and len(err.strip().splitlines()) == 1
+    write_run(tmp_path / "writing", cfg, [{"env_steps": 0, "eval_return": 1.0}], tail='{"env_st')  # being written
+    assert len(experiments.read_run(tmp_path / "writing")["returns"]) == 1
+    (tmp_path / "ok" / "config.json").write_text("{not json")
+    assert experiments.main(["plot", str(tmp_path / "ok"), "--out", str(tmp_path / "c.png")]) == 2
+    assert "ok/config.json is not a c2rl config" in capsys.readouterr().err
+    assert experiments.main(["similarity", "--updates", "0"]) == 2
+    assert "--updates must be >= 1" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert experiments.main(["sweep", "--tasks", "reacher_easy", "--logdir", str(tmp_path / "file"), "--preset", "tiny"]) == 2
+    assert "is a file" in capsys.readouterr().err
+
+
+def test_analyze_a_truncated_episode_is_one_line(tmp_path, capsys):
+    cfg = tiny_cfg(tmp_path, steps=300, prefill=1000)
+    c2rl.train(cfg, quiet=True)
+    episode = c2rl.episode_files(Path(cfg.logdir) / "episodes")[-1][1]
+    episode.write_bytes(episode.read_bytes()[:100])
+    assert experiments.main(["analyze", cfg.logdir]) == 2
+    err = capsys.readouterr().err
+    assert f"episode {episode.name} is unreadable" in err and len(err.strip().splitlines()) == 1
+
+
+def test_summary_and_curves_leave_out_unfinished_runs_and_say_so(tmp_path):
+    for seed, last in ((0, 2000), (1, 2000), (2, 600)):
+        write_run(tmp_path / f"s{seed}", {"task": "reacher_easy", "method": "c2rl", "beta": 1.5, "seed": seed, "steps": 2000},
+                  [{"env_steps": s, "eval_return": float(seed)} for s in range(0, last + 1, 200)])
+    dirs = sorted(tmp_path.iterdir())
+    table = experiments.summary_table(dirs)
+    assert "| reacher_easy | standard | c2rl | 1.5 | 2 | 2000 |" in table  # the two finished seeds
+    assert "unfinished: s2 (600 of 2000 env steps)" in table
+    assert sorted(experiments.run_groups([str(d) for d in dirs])) == [("reacher_easy", "c2rl β=1.5"),
+                                                                      ("reacher_easy", "c2rl β=1.5 unfinished")]
+
+
+def test_sweep_with_a_bad_seed_exits_2_and_writes_nothing(tmp_path, capsys):
+    assert experiments.main(["sweep", "--tasks", "reacher_easy", "--seeds", "0", "-1",
+                             "--logdir", str(tmp_path / "root"), "--preset", "tiny"]) == 2
+    err = capsys.readouterr().err
+    assert "--seed must be" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "root").exists()
+
+
+def test_offline_similarity_with_preset_auto_is_the_cpu_preset():
+    r = experiments.similarity_experiment("cartpole_swingup", episodes=2, updates=1, seed=0, preset="auto", quiet=True)
+    assert math.isfinite(r["c2rl"]["positive"]["mean"])
 
 
 @pytest.mark.parametrize("bad", [["--tasks", "nosuch_task"], ["--tasks", "reacher_easy", "--bta", "1"],
                                  ["--tasks", "reacher_easy", "--batch-size", "0"]])
 def test_sweep_with_bad_input_exits_2_and_writes_nothing(bad, tmp_path, capsys):
-    import experiments
     assert experiments.main(["sweep", *bad, "--logdir", str(tmp_path / "root"), "--preset", "tiny"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "experiments: error" in err
@@ -1652,7 +1872,6 @@ def test_sweep_with_bad_input_exits_2_and_writes_nothing(bad, tmp_path, capsys):
 
 
 def test_experiments_plot_groups_seeds_into_mean_and_std(tmp_path):
-    import experiments
     for seed, offset in ((0, 0.0), (1, 10.0)):
         d = tmp_path / f"s{seed}"
         d.mkdir()
@@ -1670,7 +1889,6 @@ def test_experiments_plot_groups_seeds_into_mean_and_std(tmp_path):
 
 
 def test_experiments_plot_draws_any_logged_metric(tmp_path, capsys):
-    import experiments
     for seed in (0, 1):
         d = tmp_path / f"s{seed}"
         d.mkdir()
@@ -1693,7 +1911,6 @@ def test_experiments_plot_draws_any_logged_metric(tmp_path, capsys):
 
 
 def test_experiments_names_group_runs_into_curves(tmp_path):
-    import experiments
     dirs = []
     for i, seed in enumerate((0, 1, 0)):
         d = tmp_path / f"r{i}"
@@ -1706,11 +1923,6 @@ def test_experiments_names_group_runs_into_curves(tmp_path):
     assert {k: len(v) for k, v in named.items()} == {("reacher_easy", "new"): 2, ("reacher_easy", "old"): 1}
     with pytest.raises(ValueError, match="3 run directories"):
         experiments.run_groups(dirs, ["one"])
-
-
-# --- the paper's experiments (experiments.py) ---------------------------------------------------
-
-import experiments  # noqa: E402
 
 
 @given(st.integers(0, 2**31 - 1), st.floats(0.01, 100))
@@ -1746,49 +1958,7 @@ def test_analyze_a_tiny_run_gives_finite_similarities_for_both_pair_kinds(tmp_pa
     assert (tmp_path / "sim.png").exists()
 
 
-def test_natural_grayscale_float_arrays_one_channel_and_the_size_limits(tmp_path):
-    rng = np.random.default_rng(0)
-    floats = rng.random((3, 6, 1, 64, 64)).astype(np.float32)  # (V, F, C=1, H, W) in [0, 1]
-    np.save(tmp_path / "f.npy", floats)
-    videos = natural_bg.load_arrays(tmp_path / "f.npy", 64, max_videos=2, max_frames=4)
-    assert len(videos) == 2 and videos[0].shape == (4, 64, 64, 3) and videos[0].dtype == np.uint8
-    want = np.clip(floats[0, :4, 0] * 255, 0, 255).astype(np.uint8)  # x 255, one channel -> three
-    for c in range(3):
-        assert np.array_equal(videos[0][..., c], want)
-    colour = rng.integers(0, 256, (1, 2, 8, 8, 3), dtype=np.uint8)
-    gray = natural_bg.VideoSource([colour[0]], grayscale=True).videos[0]
-    lum = (colour[0] @ np.array([0.299, 0.587, 0.114])).astype(np.uint8)
-    assert all(np.array_equal(gray[..., c], lum) for c in range(3))
-    source = natural_bg.load_source(tmp_path, 64, "train", max_videos=1, max_frames=2, quiet=True)
-    assert len(source.videos) == 1 and len(source.videos[0]) == 2
-
-
-def test_natural_uses_cvrls_file_names_for_the_two_splits(tmp_path):
-    arr = lambda v: np.full((1, 2, 3, 64, 64), v, np.uint8)
-    for name, value in (("natural_train.pkl", 10), ("natural_valid.pkl", 200), ("other.npy", 99)):
-        if name.endswith(".pkl"):
-            (tmp_path / name).write_bytes(pickle.dumps(arr(value)))
-        else:
-            np.save(tmp_path / name, arr(value))
-    assert natural_bg.load_source(tmp_path, 64, "train", quiet=True).videos[0].max() == 10
-    assert natural_bg.load_source(tmp_path, 64, "test", quiet=True).videos[0].max() == 200
-
-
-def test_natural_rendered_frames_hold_the_video_pixels_behind_the_agent():
-    magenta = np.zeros((3, 64, 64, 3), np.uint8)
-    magenta[..., 0], magenta[..., 2] = 255, 255  # a colour no dm_control scene has
-    env = c2rl.DMCEnv("walker_walk", 0, 2, 100, 64, 0, True, natural_bg.VideoSource([magenta]))
-    frame = env.reset()
-    is_video = np.all(frame == magenta[0], -1)
-    mask = natural_bg.background_mask(env.env.physics, 64, 64)
-    assert np.array_equal(is_video, mask)  # video exactly where the background is
-    assert 0.3 < is_video.mean() < 0.99  # and the walker in front of it
-    plain = c2rl.DMCEnv("walker_walk", 0, 2, 100, 64, 0, True).reset()
-    assert not np.all(plain == magenta[0], -1).any()
-
-
 def test_experiments_curve_of_seeds_evaluated_at_different_steps_and_the_summary_table(tmp_path):
-    import experiments
     rows = {0: [(0, 0.0), (1000, 10.0), (2000, 20.0), (3000, 30.0)], 1: [(0, 10.0), (1500, 40.0), (2500, 10.0)]}
     for seed, evals in rows.items():
         d = tmp_path / f"s{seed}"
@@ -1811,7 +1981,6 @@ def test_experiments_curve_of_seeds_evaluated_at_different_steps_and_the_summary
 
 
 def test_experiments_welch_interval_and_the_comparison_reading(tmp_path):
-    import experiments
     from scipy import stats
     a, b = [10.0, 12.0, 14.0], [1.0, 2.0, 6.0]
     diff, low, high = experiments.welch_ci(a, b)
@@ -1831,23 +2000,11 @@ def test_experiments_welch_interval_and_the_comparison_reading(tmp_path):
 
 
 def test_analyze_a_run_that_never_trained_uses_the_range_of_its_episodes(tmp_path):
-    import experiments
     cfg = tiny_cfg(tmp_path, task="cartpole_swingup", steps=300, prefill=1000)  # random actions only
     c2rl.train(cfg, quiet=True)
     assert not math.isfinite(c2rl.load_checkpoint(cfg.logdir)["return_range"][0])  # no batch was sampled
     r = experiments.analyze(Path(cfg.logdir), None)
     assert r["episodes"] >= 2 and r["bins"] > 1 and r["positive"]["pairs"] > 0
-
-
-def test_bench_counts_a_convolution_and_a_linear_layer_as_by_hand():
-    import bench_c2rl
-    conv, x = torch.nn.Conv2d(3, 8, 4, 2), torch.randn(5, 3, 64, 64)
-    out_hw = (64 - 4) // 2 + 1
-    forward = 2 * 5 * 8 * out_hw * out_hw * 3 * 4 * 4  # a multiply and an add per weight per output
-    assert bench_c2rl.count_flops(lambda: conv(x)) == forward
-    assert bench_c2rl.count_flops(lambda: conv(x).sum().backward()) == 2 * forward  # weight grad only: x needs none
-    lin, y = torch.nn.Linear(40, 30), torch.randn(7, 40, requires_grad=True)
-    assert bench_c2rl.count_flops(lambda: lin(y).sum().backward()) == 3 * 2 * 7 * 40 * 30  # forward, grad x, grad W
 
 
 def test_offline_similarity_experiment_trains_both_world_models_on_one_dataset():
@@ -1904,3 +2061,29 @@ def test_sweep_through_a_real_local_ray_instance(tmp_path):
     assert r["failed"] == [] and len(r["ran"]) == 2
     for name in r["ran"]:
         assert experiments.run_status(tmp_path / name) == "finished"
+
+# --- the benchmark (bench_c2rl.py) ----------------------------------------------------------------
+
+def test_bench_unknown_task_is_a_usage_error_before_any_timing():
+    t0 = time.time()
+    r = subprocess.run([sys.executable, str(HERE / "bench_c2rl.py"), "--task", "nosuch"], capture_output=True, text=True)
+    assert r.returncode == 2 and "unknown task" in r.stderr and "Traceback" not in r.stderr
+    assert time.time() - t0 < 60
+
+
+@pytest.mark.parametrize("units", [False, True])
+def test_bench_times_bf16_only_where_the_cpu_has_bf16_units_or_when_asked(units, monkeypatch):
+    monkeypatch.setattr(c2rl, "cpu_has_bf16_units", lambda: units)
+    precisions, note = bench_c2rl.timed_precisions(torch.device("cpu"), asked_bf16=False)
+    assert precisions == (("fp32", "bf16") if units else ("fp32",)) and ("no bf16 units" in note) != units
+    assert bench_c2rl.timed_precisions(torch.device("cpu"), asked_bf16=True) == (("fp32", "bf16"), "")
+
+
+def test_bench_counts_a_convolution_and_a_linear_layer_as_by_hand():
+    conv, x = torch.nn.Conv2d(3, 8, 4, 2), torch.randn(5, 3, 64, 64)
+    out_hw = (64 - 4) // 2 + 1
+    forward = 2 * 5 * 8 * out_hw * out_hw * 3 * 4 * 4  # a multiply and an add per weight per output
+    assert bench_c2rl.count_flops(lambda: conv(x)) == forward
+    assert bench_c2rl.count_flops(lambda: conv(x).sum().backward()) == 2 * forward  # weight grad only: x needs none
+    lin, y = torch.nn.Linear(40, 30), torch.randn(7, 40, requires_grad=True)
+    assert bench_c2rl.count_flops(lambda: lin(y).sum().backward()) == 3 * 2 * 7 * 40 * 30  # forward, grad x, grad W
