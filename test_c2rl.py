@@ -177,6 +177,7 @@ def start_states(cfg, T=2, B=3, seed=1):
     return {"deter": torch.randn(T, B, cfg.deter_size, generator=g, dtype=torch.float64),
             "stoch": torch.randn(T, B, cfg.stoch_size, generator=g, dtype=torch.float64)}
 
+
 # --- config ---------------------------------------------------------------------------------------
 
 def test_presets_override_and_explicit_flags_win():
@@ -195,6 +196,7 @@ def test_preset_auto_is_paper_on_a_cuda_device_and_cpu_elsewhere(cuda, monkeypat
     assert cfg.preset == ("paper" if cuda else "cpu")
     assert cfg.batch_size == (50 if cuda else c2rl.presets("cpu", "reacher_easy")["batch_size"])
     assert c2rl.parse_config(["--device", "cpu"]).preset == "cpu"  # the device asked for decides
+
 
 # --- Eq. 10: limited returns and their bins -------------------------------------------------------
 
@@ -266,6 +268,7 @@ def test_eq10_return_range_is_the_running_extreme_of_every_sample_seen():
     rr.update(np.array([0.5]))
     assert (rr.low, rr.high) == (-1.0, 3.0)
 
+
 # --- Eq. 12: TD(λ) returns ------------------------------------------------------------------------
 
 @st.composite
@@ -312,6 +315,7 @@ def test_eq12_a_discount_tensor_matches_the_float_and_each_column_is_independent
     torch.testing.assert_close(out, c2rl.lambda_return(reward, value, boot, torch.full((H, B), gamma, dtype=torch.float64), lam))
     for b in range(B):
         torch.testing.assert_close(out[:, b], c2rl.lambda_return(reward[:, b:b + 1], value[:, b:b + 1], boot[b:b + 1], gamma, lam)[:, 0])
+
 
 # --- Eq. 4 / 9: SSCL ------------------------------------------------------------------------------
 
@@ -375,6 +379,7 @@ def test_eq9_sscl_logits_pair_latents_and_embeddings_inside_each_sequence():
     flat = c2rl.batch_logits(f, feat, embed)  # [N, N] over N = T·B, time-major flattening
     assert flat.shape == (8, 8)
     assert flat[1 * 2 + 0, 3 * 2 + 1].item() == pytest.approx((f.g(feat[1, 0]) @ f.k(embed[3, 1])).item())
+
 
 # --- Eq. 5 / 9: DSCL and CVRL's InfoNCE -----------------------------------------------------------
 
@@ -443,6 +448,7 @@ def test_eq9_dscl_stays_finite_for_extreme_logits_since_the_anchor_is_its_own_po
     loss = c2rl.dscl_loss(logits, torch.tensor([0, 1]))
     assert torch.isfinite(loss) and loss.item() == pytest.approx(2e4)
 
+
 # --- Eq. 9: the KL term ---------------------------------------------------------------------------
 
 @given(st.integers(1, 6), st.integers(0, 2**31 - 1))
@@ -472,6 +478,7 @@ def test_eq9_kl_below_free_nats_gives_no_gradient():
     grads = torch.autograd.grad(m["loss_kl"], prior_params, allow_unused=True)
     assert all(g is None or g.abs().max() == 0 for g in grads)
 
+
 # --- networks -------------------------------------------------------------------------------------
 
 def test_eq1_encoder_maps_64x64_frames_to_1024_at_paper_size():
@@ -500,6 +507,7 @@ def test_initialisation_is_keras_glorot_uniform_zero_biases_and_an_orthogonal_re
     limit = math.sqrt(6 / (gru.weight_ih.shape[0] + gru.weight_ih.shape[1]))
     assert gru.weight_ih.abs().max() <= limit and gru.weight_ih.std().item() == pytest.approx(limit / math.sqrt(3), rel=0.03)
     assert torch.all(gru.bias_ih == 0) and torch.all(gru.bias_hh == 0)
+
 
 # --- Eq. 1: the RSSM ------------------------------------------------------------------------------
 
@@ -551,6 +559,7 @@ def test_eq1_observe_chains_deter_step_and_the_posterior_from_a_zero_state(monke
         torch.testing.assert_close(post["stoch"][t], s)
         for got, want in zip((post["prior_mean"][t], post["prior_std"][t]), o_prior(rssm, h)):
             torch.testing.assert_close(got, want)
+
 
 # --- Eq. 9: the world-model loss and the compatibility networks -----------------------------------
 
@@ -622,6 +631,7 @@ def test_eq9_compatibility_networks_have_cvrls_layers_and_end_in_elu():
     assert g.min() >= -1 and k.min() >= -1  # ELU outputs
     small = c2rl.WorldModel(config("paper", compat_size=30, compat_obs_size=50), 2).f1
     assert widths(small.g)[-1] == (30, 30) and widths(small.k) == [(1024, 50), (50, 30)]
+
 
 # --- Eq. 11: the actor and its diagnostics --------------------------------------------------------
 
@@ -699,6 +709,7 @@ def test_actor_diagnostics_are_finite_where_the_actions_round_to_the_box_edge():
     log_gauss = (-0.5 * draws["noise"].double() ** 2 - torch.log(4.0 * torch.tensor(2 * math.pi).sqrt())).sum()
     assert d["actor_entropy"].item() == pytest.approx(-(log_gauss + 2 * torch.log(torch.cosh(u)).sum()).item(), rel=1e-5)
 
+
 # --- Eq. 13-14: imagination and the behaviour losses ----------------------------------------------
 
 def test_eq13_actor_loss_leaves_world_model_gradients_and_weights_untouched():
@@ -772,24 +783,28 @@ def test_eq13_imagine_advances_h_by_deter_step_with_one_actor_action_per_step(mo
     assert all(not torch.allclose(feat[t, :, cfg.stoch_size:], feat[t + 1, :, cfg.stoch_size:]) for t in range(cfg.horizon))
 
 
-def test_eq13_the_actor_step_is_one_clipped_adam_step_on_the_oracle_gradient(monkeypatch):
+@pytest.mark.parametrize("model,loss", [("actor", 0), ("value", 1)])
+def test_eq13_14_each_step_is_one_clipped_adam_step_on_its_own_oracle_loss(model, loss, monkeypatch):
+    """The actor's step on Eq. 13 alone, the value's on Eq. 14 alone (the actor loss depends on the
+    value's weights through the bootstrap, so a value step on both would differ)."""
     agent, cfg = double_agent()
     post = start_states(cfg)
     twin = c2rl.copy.deepcopy(agent)
     noise = RecordNoise(monkeypatch)
     c2rl.update_behaviour(agent, c2rl.make_optimizers(agent, cfg), post, cfg)
     h, s = post["deter"].reshape(-1, cfg.deter_size), post["stoch"].reshape(-1, cfg.stoch_size)
-    o_loss, *_ = o_behaviour(twin, h, s, noise.draws, cfg)
-    params = list(twin.actor.parameters())
+    o_loss = o_behaviour(twin, h, s, noise.draws, cfg)[loss]
+    params = list(getattr(twin, model).parameters())
     grads = torch.autograd.grad(o_loss, params)
     norm = torch.sqrt(sum((g ** 2).sum() for g in grads))
     scale = min(1.0, cfg.grad_clip / (norm.item() + 1e-6))
-    lr, eps = cfg.actor_lr, 1e-8
-    for p, g, new in zip(params, grads, agent.actor.parameters()):
+    lr, eps = getattr(cfg, f"{model}_lr"), 1e-8
+    for p, g, new in zip(params, grads, getattr(agent, model).parameters()):
         g = g * scale
         m, v = 0.1 * g, 0.001 * g ** 2  # Adam's first step, bias-corrected: m̂ = g, v̂ = g²
         step = (m / 0.1) / (torch.sqrt(v / 0.001) + eps)
         torch.testing.assert_close(new, p - lr * step)
+
 
 # --- Sec. 3: the plan step ------------------------------------------------------------------------
 
@@ -848,6 +863,7 @@ def test_sec3_acting_refines_the_actor_action_and_then_adds_the_exploration_nois
     evaluation, (h, s, _) = agent.policy(obs, agent.initial_state("cpu"), explore=False, noise=0.0)
     torch.testing.assert_close(seen[0], agent.actor.mode(torch.cat([s, h], -1)))  # the plan starts at the mode
     assert not torch.allclose(evaluation, seen[0][0])
+
 
 # --- optimisation: mixed precision, no host reads -------------------------------------------------
 
@@ -959,6 +975,7 @@ def test_the_update_never_reads_a_tensor_back_to_the_host(method, monkeypatch):
     monkeypatch.undo()
     assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and torch.isfinite(v) for v in metrics.values())
 
+
 # --- replay ---------------------------------------------------------------------------------------
 
 def test_replay_sequences_come_from_one_episode_and_frames_stay_uint8():
@@ -994,6 +1011,7 @@ def test_to_device_makes_numpy_batches_time_major():
         for t in range(5):
             assert np.array_equal(out["obs"][t, b].numpy(), sample["obs"][b, t])
             assert out["reward"][t, b].item() == sample["reward"][b, t]
+
 
 # --- environment ----------------------------------------------------------------------------------
 
@@ -1043,6 +1061,7 @@ def test_action_stats_of_an_episode_name_a_constant_edge_action():
     assert mixed["action_mean"] == pytest.approx(0.06125)
     assert mixed["action_std"] == pytest.approx(np.std([-1.0, 0.5, 0.995, -0.25]))
     assert mixed["action_saturated"] == 0.5
+
 
 # --- the training loop: small real runs -----------------------------------------------------------
 
@@ -1097,6 +1116,7 @@ def test_a_non_finite_loss_stops_the_run_naming_the_loss(tmp_path, monkeypatch, 
     assert c2rl.main(argv) == 3  # the documented exit status of a non-finite loss
     err = capsys.readouterr().err
     assert "error: loss_dscl" in err and "nan at update 1 " in err  # named first: the cause
+
 
 # --- CLI ------------------------------------------------------------------------------------------
 
@@ -1154,6 +1174,7 @@ def test_the_first_line_names_the_auto_preset_the_precision_and_why(tmp_path, ca
     assert "preset cpu (auto: no CUDA device; --preset paper for the paper's sizes)" in first
     assert "precision fp32 (the CPU has no bf16 units)" in first and "ETA" in first
     assert json.loads((tmp_path / "run" / "config.json").read_text())["precision"] == "fp32"  # what ran
+
 
 # --- runs that survive: run directory, checkpoints, resume, determinism ---------------------------
 
@@ -1445,6 +1466,12 @@ def test_run_resume_with_precision_auto_takes_the_runs_precision(interrupted_run
     assert c2rl.main(["--resume", str(interrupted_run), "--precision", "auto"]) == 0
 
 
+def test_run_logdir_that_is_a_file_says_so_and_advises_no_resume(tmp_path, capsys):
+    (tmp_path / "file").write_text("mine")
+    err = main_fails(["--preset", "tiny", "--logdir", tmp_path / "file"], capsys, "is a file, not a directory")
+    assert "--resume" not in err and (tmp_path / "file").read_text() == "mine"
+
+
 def test_run_directory_has_one_writer_and_names_the_pid_that_holds_it(tmp_path):
     run = tmp_path / "run"
     first = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--steps", "1500",
@@ -1602,6 +1629,7 @@ def test_kept_heap_holds_a_freed_64mb_activation_for_the_next_update():
         return float(r.stdout)
     assert kept_mb("default") < 16  # glibc unmaps it at once: the next update faults it in again
     assert kept_mb("keep") > 60
+
 
 # --- natural backgrounds (natural_bg.py) ----------------------------------------------------------
 
@@ -1780,6 +1808,7 @@ def test_natural_rendered_frames_hold_the_video_pixels_behind_the_agent():
     assert 0.3 < is_video.mean() < 0.99  # and the walker in front of it
     plain = c2rl.DMCEnv("walker_walk", seed=0, action_repeat=2, time_limit=100, fast_render=True).reset()
     assert not np.all(plain == magenta[0], -1).any()
+
 
 # --- the paper's experiments (experiments.py) -----------------------------------------------------
 
@@ -2061,6 +2090,7 @@ def test_sweep_through_a_real_local_ray_instance(tmp_path):
     assert r["failed"] == [] and len(r["ran"]) == 2
     for name in r["ran"]:
         assert experiments.run_status(tmp_path / name) == "finished"
+
 
 # --- the benchmark (bench_c2rl.py) ----------------------------------------------------------------
 
