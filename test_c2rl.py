@@ -863,6 +863,14 @@ def test_sec3_acting_refines_the_actor_action_and_then_adds_the_exploration_nois
     evaluation, (h, s, _) = agent.policy(obs, agent.initial_state("cpu"), explore=False, noise=0.0)
     torch.testing.assert_close(seen[0], agent.actor.mode(torch.cat([s, h], -1)))  # the plan starts at the mode
     assert not torch.allclose(evaluation, seen[0][0])
+    planned = []
+    monkeypatch.setattr(c2rl, "plan_action", lambda *a: seen.append(a[3]) or planned.append(real(*a)) or planned[-1])
+    noise = RecordNoise(monkeypatch)  # draws: the posterior, the actor, the plan's imagination, the exploration
+    torch.manual_seed(2)
+    explored, (h, s, _) = agent.policy(obs, agent.initial_state("cpu"), explore=True, noise=0.5)
+    mean, std = agent.actor(torch.cat([s, h], -1))
+    torch.testing.assert_close(seen[-1], torch.tanh(mean + std * noise.draws[1]))  # the plan refines the sample
+    torch.testing.assert_close(explored, (planned[-1] + 0.5 * noise.draws[-1]).clamp(-1, 1)[0])  # then the noise
 
 
 # --- optimisation: mixed precision, no host reads -------------------------------------------------
@@ -991,6 +999,10 @@ def test_replay_sequences_come_from_one_episode_and_frames_stay_uint8():
         assert (obs == episode).all() and (np.diff(reward) == 1).all() and reward[0] // 1000 == episode
     raw = sum(e["obs"].nbytes for e in replay.episodes)
     assert replay.nbytes() <= 1.05 * raw
+    short = c2rl.Replay(np.random.default_rng(0), 3)
+    short.add({"obs": np.zeros((12, 64, 64, 3), np.uint8), "action": np.zeros((12, 1), np.float32),
+               "reward": np.arange(12, dtype=np.float32)})
+    assert set(short.sample(200, 10)["reward"][:, 0]) == {0, 1, 2}  # every start, the last one too
 
 
 def test_replay_draws_are_reproducible_from_its_generator():
