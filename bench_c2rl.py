@@ -164,7 +164,7 @@ def main():
     r["precision_auto"] = f"{auto} ({why})"
     precisions, note = timed_precisions(device, args.bf16)
     say = (lambda *a: None) if args.json else (lambda text: print(text, flush=True))
-    show = lambda name, value, detail="": say(f"  {name:<34} {value:>16}   {detail}")
+    show = lambda name, value, detail="": say(f"  {name:<40} {value:>16}   {detail}")
     say(f"c2rl benchmark on {r['machine']} ({device}), medians of {args.repeats} after {args.warmup} "
         f"warm-up updates; --precision auto: {r['precision_auto']}")
     if note:
