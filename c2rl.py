@@ -1604,12 +1604,12 @@ def open_run(cfg: Config, quiet: bool, preset_note: str = "") -> tuple[Run, "Boo
         except OSError as e:
             raise ValueError(f"cannot write to {rundir.path} ({e.strerror or type(e).__name__}); "
                              f"continue with --resume {rundir.path}") from None
+        book = Bookkeeping(run, rundir, quiet)
+        book.start(update_s, step_s, f"preset {cfg.preset}{preset_note} | precision {precision} "
+                                     f"({why_precision})")
     except BaseException:
         rundir.release()
         raise
-    book = Bookkeeping(run, rundir, quiet)
-    book.start(update_s, step_s, f"preset {cfg.preset}{preset_note} | precision {precision} "
-                                 f"({why_precision})")
     return run, book
 
 
