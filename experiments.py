@@ -381,13 +381,13 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
     for spec in grid(tasks, methods, betas, seeds, seed_first):
         cmd, status = command(spec, root, passthrough)
         if status in ("finished", "running"):
-            skipped.append(spec["name"])
+            skipped.append((spec["name"], status))
         else:
             jobs.append((spec["name"], cmd, str(root / "logs" / f"{spec['name']}.log"), status, spec))
     say = (lambda *a: None) if quiet else print
-    running = [name for name in skipped if run_status(root / name) == "running"]
+    running = sum(status == "running" for _, status in skipped)
     say(f"sweep: {len(jobs)} runs to do ({sum(j[3] == 'interrupted' for j in jobs)} resumed), "
-        f"{len(skipped) - len(running)} finished already, {len(running)} running in another process, "
+        f"{len(skipped) - running} finished already, {running} running in another process, "
         f"under {root}")
     if ray_address:
         import ray
@@ -415,7 +415,7 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
     if dirs:
         shown = ("eval_return", "eval_return_train") if "--eval-train-videos" in passthrough else ("eval_return",)
         plot([str(d) for d in dirs], str(root / "curves.png"), metrics=shown)
-    return {"ran": [j[0] for j in jobs], "skipped": skipped, "failed": failed, "summary": table}
+    return {"ran": [j[0] for j in jobs], "skipped": [name for name, _ in skipped], "failed": failed, "summary": table}
 
 
 def score(returns: np.ndarray, last: int = 3) -> float:
