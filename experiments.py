@@ -9,6 +9,9 @@
     python experiments.py similarity [--task walker_walk --episodes 20 --updates 300]
         offline Fig. 5a: one fixed dataset, the world model alone trained with C2RL and with CVRL
         from the same seed, both similarity pairs side by side
+    python experiments.py summary RUN_DIR... [--out summary.md]
+        the tables a sweep writes, for any run directories: score (mean of the last three
+        evaluations) mean ± std and 95% interval over seeds, C2RL − CVRL, one row per run
     python experiments.py sweep --tasks T... --methods c2rl cvrl --betas 0 0.5 1.5 3 --seeds 0 1 2
                                 [--parallel N | --ray ADDRESS|local] [--logdir ROOT] [c2rl.py flags]
         the grid, one run directory each; finished runs are skipped, interrupted ones resumed;
@@ -65,7 +68,8 @@ def read_run(run_dir: Path, metrics=()) -> dict:
                      np.array([r[name] for r in rows if name in r], float)) for name in ("eval_return", *metrics)}
     last = max((r["env_steps"] for r in rows), default=0)
     return {"dir": run_dir, "config": config, "steps": steps, "returns": returns, "returns_train": train_videos,
-            "curves": curves, "env_steps": last, "finished": last >= config.get("steps", 0) and
+            "curves": curves, "env_steps": last, "wall_s": max((r.get("wall_s", 0.0) for r in rows), default=0.0),
+            "finished": last >= config.get("steps", 0) and
             bool(len(steps)) and steps[-1] >= last}
 
 
@@ -409,7 +413,7 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
         say(f"sweep: {name} failed; see {root / 'logs' / (name + '.log')}")
     dirs = [root / spec["name"] for spec in grid(tasks, methods, betas, seeds)
             if (root / spec["name"] / "metrics.jsonl").exists()]
-    table = summary_table(dirs) + "\n\n" + comparison_table(dirs)
+    table = summary_text(dirs)
     (root / "summary.md").write_text(table + "\n")
     say(table)
     if dirs:
@@ -447,27 +451,72 @@ def summary_groups(run_dirs: list[Path]) -> dict:
     return groups
 
 
+def mean_ci(x, level: float = 0.95) -> tuple[float, float]:
+    """The t-interval of the mean over seeds (sample std, n - 1 degrees of freedom; needs 2+)."""
+    from scipy import stats
+    x = np.asarray(x, float)
+    half = stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
+    return float(x.mean() - half), float(x.mean() + half)
+
+
 def summary_table(run_dirs: list[Path]) -> str:
-    """Per task, background, method and β over seeds (mean ± std): the score (mean of the last three
-    evaluations), the best and the final evaluation; on training videos too where they were run.
-    Runs that did not reach their --steps are left out of it and named below it."""
+    """Per task, background, method and β over seeds (mean ± std, std with ddof 0): the score (mean
+    of the last three evaluations) and the 95% t-interval of its mean, the best and the final
+    evaluation; on training videos too where they were run. Runs that did not reach their --steps
+    are left out of it and named below it."""
     groups = summary_groups(run_dirs)
-    lines = ["| task | background | method | β | seeds | env steps | score (last 3) | best | final | "
-             "score, training videos |", "|-|-|-|-|-|-|-|-|-|-|"]
+    lines = ["| task | background | method | β | seeds | env steps | score (last 3) | 95% CI | best | final | "
+             "score, training videos |", "|-|-|-|-|-|-|-|-|-|-|-|"]
     ms = lambda x: f"{np.mean(x):.1f} ± {np.std(x):.1f}"
     for key in sorted(groups, key=str):
         runs = groups[key]
         scores = [score(r["returns"]) for r in runs]
+        ci = "[{:.1f}, {:.1f}]".format(*mean_ci(scores)) if len(scores) > 1 else "-"
         train = [score(r["returns_train"]) for r in runs]
         steps = min(int(r["steps"][-1]) for r in runs)
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {'-' if key[3] is None else f'{key[3]:g}'} | {len(runs)} | "
-                     f"{steps} | {ms(scores)} | {ms([r['returns'].max() for r in runs])} | "
+                     f"{steps} | {ms(scores)} | {ci} | {ms([r['returns'].max() for r in runs])} | "
                      f"{ms([r['returns'][-1] for r in runs])} | {ms(train) if np.all(np.isfinite(train)) else '-'} |")
     unfinished = [r for r in map(read_run, run_dirs) if not r["finished"]]
     if unfinished:
         lines.append("\nLeft out, unfinished: " + ", ".join(
             f"{r['dir'].name} ({r['env_steps']} of {r['config'].get('steps')} env steps)" for r in unfinished) + ".")
     return "\n".join(lines)
+
+
+def machine(run_dir: Path) -> str:
+    """What a run ran on, from its run.json (one entry per start): the CPU models, threads and
+    precisions of its starts, each value once, in order; "-" without a run.json."""
+    try:
+        starts = json.loads((Path(run_dir) / "run.json").read_text())["runs"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError):
+        return "-"
+    once = lambda name: list(dict.fromkeys(str(s.get(name, "?")) for s in starts))
+    threads = once("threads")
+    return (f"{', '.join(once('cpu'))}; {', '.join(threads)} thread{'' if threads == ['1'] else 's'}; "
+            f"{', '.join(once('precision'))}")
+
+
+def runs_table(run_dirs: list[Path]) -> str:
+    """One row per finished run: its score, best evaluation and score on the training videos, its
+    wall time (the run's own compute time, summed over its starts: the largest wall_s logged) and
+    machine."""
+    groups = summary_groups(run_dirs)
+    lines = ["| task | background | method | β | seed | env steps | score (last 3) | best | "
+             "score, training videos | wall time (min) | machine |", "|-|-|-|-|-|-|-|-|-|-|-|"]
+    for key in sorted(groups, key=str):
+        for r in sorted(groups[key], key=lambda r: r["config"].get("seed", 0)):
+            train = score(r["returns_train"])
+            lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {'-' if key[3] is None else f'{key[3]:g}'} | "
+                         f"{r['config'].get('seed', '-')} | {int(r['steps'][-1])} | {score(r['returns']):.1f} | "
+                         f"{r['returns'].max():.1f} | {f'{train:.1f}' if np.isfinite(train) else '-'} | "
+                         f"{r['wall_s'] / 60:.1f} | {machine(r['dir'])} |")
+    return "\n".join(lines)
+
+
+def summary_text(run_dirs: list[Path]) -> str:
+    """summary.md: the table over seeds, C2RL − CVRL, and the table of runs."""
+    return "\n\n".join((summary_table(run_dirs), comparison_table(run_dirs), runs_table(run_dirs)))
 
 
 def comparison_table(run_dirs: list[Path]) -> str:
@@ -510,6 +559,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", default="cpu", help="c2rl.py preset of the model and batch sizes")
     p.add_argument("--out", default="similarity.png", help="histogram PNG")
+    p = sub.add_parser("summary", help="summary.md of run directories: over seeds, C2RL − CVRL, per run")
+    p.add_argument("runs", nargs="+", help="run directories")
+    p.add_argument("--out", default=None, help="markdown file to write (default: print only)")
     p = sub.add_parser("sweep", help="a grid of runs, locally or on Ray; unknown flags go to c2rl.py")
     p.add_argument("--tasks", nargs="+", required=True)
     p.add_argument("--methods", nargs="+", default=["c2rl"], choices=["c2rl", "cvrl"])
@@ -533,6 +585,13 @@ def main(argv=None) -> int:
             for kind in ("positive", "negative"):
                 print(f"  {kind:<9} {r[kind]['mean']:.3f} ± {r[kind]['std']:.3f}  ({r[kind]['pairs']} pairs)")
             print(f"wrote {out}")
+        elif args.command == "summary":
+            out = None if args.out is None else check_out(args.out)
+            text = summary_text([Path(d) for d in args.runs])
+            print(text)
+            if out is not None:
+                c2rl.atomic_write(out, lambda tmp: tmp.write_text(text + "\n"))
+                print(f"wrote {out}")
         elif args.command == "similarity":
             r = similarity_experiment(args.task, args.episodes, args.updates, args.seed, args.preset, Path(args.out))
             print(similarity_table(r))

@@ -2017,8 +2017,32 @@ def test_experiments_curve_of_seeds_evaluated_at_different_steps_and_the_summary
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[4:6] == ["2", "2500"]
     assert cells[6] == "20.0 ± 0.0"  # score, the mean of the last three: (10+20+30)/3 and (10+40+10)/3
-    assert cells[7] == "35.0 ± 5.0"  # best: 30 and 40
-    assert cells[8] == "20.0 ± 10.0"  # final: 30 and 10
+    assert cells[7] == "[20.0, 20.0]"  # its 95% t-interval: the seeds agree
+    assert cells[8] == "35.0 ± 5.0"  # best: 30 and 40
+    assert cells[9] == "20.0 ± 10.0"  # final: 30 and 10
+
+
+def test_summary_interval_of_the_mean_score_and_the_table_of_runs(tmp_path, capsys):
+    from scipy import stats
+    scores = [10.0, 13.0, 22.0]
+    for seed, v in enumerate(scores):
+        rows = [{"env_steps": s, "eval_return": v, "wall_s": 60.0 * (seed + 1) * s / 2000} for s in (0, 1000, 2000)]
+        write_run(tmp_path / f"s{seed}", {"task": "reacher_easy", "method": "cvrl", "beta": 1.5, "seed": seed,
+                                          "steps": 2000}, rows)
+        starts = [{"env_steps": 0, "cpu": "CPU A", "threads": 1, "precision": "bf16"},
+                  {"env_steps": 1000, "cpu": "CPU A" if seed else "CPU B", "threads": 1, "precision": "bf16"}]
+        (tmp_path / f"s{seed}" / "run.json").write_text(json.dumps({"runs": starts}))
+    dirs = sorted(tmp_path.iterdir())
+    low, high = stats.t.interval(0.95, len(scores) - 1, np.mean(scores), stats.sem(scores))
+    row = [line for line in experiments.summary_table(dirs).splitlines() if "reacher_easy" in line][0]
+    assert f"| 15.0 ± {np.std(scores):.1f} | [{low:.1f}, {high:.1f}] |" in row
+    runs = experiments.runs_table(dirs).splitlines()
+    assert runs[2] == "| reacher_easy | standard | cvrl | - | 0 | 2000 | 10.0 | 10.0 | - | 1.0 | CPU A, CPU B; 1 thread; bf16 |"  # in the order of its starts
+    assert runs[3].endswith("| 2.0 | CPU A; 1 thread; bf16 |")  # wall time in minutes, from the last row
+    assert experiments.main(["summary", *map(str, dirs), "--out", str(tmp_path / "summary.md")]) == 0
+    text = (tmp_path / "summary.md").read_text()
+    assert experiments.summary_table(dirs) in text and experiments.runs_table(dirs) in text
+    assert text.strip() in capsys.readouterr().out
 
 
 def test_experiments_welch_interval_and_the_comparison_reading(tmp_path):
