@@ -911,14 +911,16 @@ class DMCEnv:
             frame = natural_bg.composite(frame, mask, self.background.next())
         return frame
 
-    def reset(self) -> np.ndarray:
+    def reset(self, render: bool = True) -> np.ndarray | None:
+        """render=False (and in step): physics only, no frame; the episodes' initial states come
+        from the task's own generator, so they are the same with and without frames."""
         self.env.reset()
         if self.background is not None:
             self.background.reset(self.bg_rng)  # a new video and start frame per episode
         self.t = 0
-        return self.render()
+        return self.render() if render else None
 
-    def step(self, action: np.ndarray):
+    def step(self, action: np.ndarray, render: bool = True):
         """action in [-1, 1]^A -> (frame, summed reward, done)."""
         action = self.low + (np.asarray(action, np.float64) + 1) / 2 * (self.high - self.low)
         reward = 0.0
@@ -928,7 +930,11 @@ class DMCEnv:
             if ts.last():
                 break
         self.t += 1
-        return self.render(), reward, ts.last() or self.t >= self.max_steps
+        return self.render() if render else None, reward, ts.last() or self.t >= self.max_steps
+
+
+# the evaluation environments' seeds, cfg.seed + offset: never the training episodes' initial states
+EVAL_SEED_OFFSETS = {"eval_return": 10_000, "eval_return_train": 20_000}
 
 
 class RandomPolicy:
@@ -1008,10 +1014,12 @@ class Run:
         self.cfg, self.device = cfg, device
         self.env = DMCEnv.from_config(cfg, backgrounds["train"])
         # evaluation: the held-out videos first, then (asked for) the training videos' own playback
-        self.eval_envs = {"eval_return": DMCEnv.from_config(cfg, backgrounds["test"], 10_000)}
+        offsets = EVAL_SEED_OFFSETS
+        self.eval_envs = {"eval_return": DMCEnv.from_config(cfg, backgrounds["test"],
+                                                            offsets["eval_return"])}
         if cfg.eval_train_videos and backgrounds["train"] is not None:
             self.eval_envs["eval_return_train"] = DMCEnv.from_config(
-                cfg, backgrounds["train"].fork(), 20_000)
+                cfg, backgrounds["train"].fork(), offsets["eval_return_train"])
         self.agent = Agent(cfg, self.env.action_dim).to(device)
         self.opts = make_optimizers(self.agent, cfg)
         self.replay = Replay(np.random.default_rng(cfg.seed), cfg.return_window)

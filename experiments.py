@@ -9,6 +9,9 @@
     python experiments.py similarity [--task walker_walk --episodes 20 --updates 300]
         offline Fig. 5a: one fixed dataset, the world model alone trained with C2RL and with CVRL
         from the same seed, both similarity pairs side by side
+    python experiments.py baseline RUN_DIR [--action -1 -1]
+        uniform random actions or a constant action on the run's own evaluation episodes (same seeds, same initial
+        states), beside the run's evaluations: is a flat run a constant action?
     python experiments.py summary RUN_DIR... [--out summary.md]
         the tables a sweep writes, for any run directories: score (mean of the last three
         evaluations) mean ± std and 95% interval over seeds, C2RL − CVRL, one row per run
@@ -156,6 +159,75 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return Path(out)
+
+
+# --- reference policies on a run's own evaluation episodes ------------------------------------
+
+class ConstantPolicy:
+    """One fixed action in [-1, 1]^A at every step (a collapsed actor's evaluation action)."""
+
+    def __init__(self, action: np.ndarray):
+        self.action = np.asarray(action, np.float32)
+
+    def reset(self):
+        pass
+
+    def __call__(self, obs) -> np.ndarray:
+        return self.action
+
+
+def reference_policy(action, action_dim: int, seed: int = 0):
+    """None: uniform random actions (as the prefill); else one action per dimension in [-1, 1]."""
+    if action is None:
+        return c2rl.RandomPolicy(np.random.default_rng(seed), action_dim)
+    action = np.asarray(action, float)
+    if action.shape != (action_dim,) or np.any(np.abs(action) > 1):
+        raise ValueError(f"--action {' '.join(f'{a:g}' for a in action.ravel())}: give {action_dim} "
+                         f"actions in [-1, 1], e.g. --action {' '.join(['-1'] * action_dim)}")
+    return ConstantPolicy(action)
+
+
+def baseline(run_dir: Path, action=None, seed: int = 0) -> dict:
+    """A constant action (or, action None, uniform random actions) on a run's own evaluation episodes -> {row name: (env steps, the run's
+    evaluation returns, the policy's)}: the same environments (cfg.seed + c2rl.EVAL_SEED_OFFSETS),
+    cfg.eval_episodes episodes per evaluation, so the same initial states (targets, poses) one by
+    one; physics only, no frames (a background changes the pixels, never the physics)."""
+    run = read_run(run_dir)
+    names = {f.name for f in c2rl.dataclasses.fields(c2rl.Config)}
+    cfg = c2rl.Config(**{k: v for k, v in run["config"].items() if k in names})
+    rows = {"eval_return": run["returns"], "eval_return_train": run["returns_train"]}
+    curves = {}
+    for name, offset in c2rl.EVAL_SEED_OFFSETS.items():
+        if not np.any(np.isfinite(rows[name])):
+            continue  # not evaluated on the training videos
+        env = c2rl.DMCEnv.from_config(cfg, None, offset)
+        act = reference_policy(action, env.action_dim, seed)
+        returns = []
+        for _ in rows[name]:
+            episode_returns = []
+            for _ in range(cfg.eval_episodes):
+                env.reset(render=False)
+                act.reset()
+                total, done = 0.0, False
+                while not done:
+                    _, reward, done = env.step(act(None), render=False)
+                    total += reward
+                episode_returns.append(total)
+            returns.append(np.mean(episode_returns))
+        curves[name] = (run["steps"], rows[name], np.array(returns))
+    return curves
+
+
+def baseline_table(curves: dict, action=None) -> str:
+    policy = "random actions" if action is None else "--action " + " ".join(f"{a:g}" for a in action)
+    lines = []
+    for name, (steps, run_returns, policy_returns) in curves.items():
+        lines += [f"{name}: the run beside {policy} on the same episodes", "",
+                  "| env steps | run | policy | run − policy |", "|-|-|-|-|"]
+        lines += [f"| {int(s)} | {a:.1f} | {b:.1f} | {a - b:.1f} |" for s, a, b in zip(steps, run_returns, policy_returns)]
+        lines += ["", f"score (last 3): run {score(run_returns):.1f}, policy {score(policy_returns):.1f}; "
+                      f"mean |run − policy| {np.mean(np.abs(run_returns - policy_returns)):.1f}", ""]
+    return "\n".join(lines).rstrip()
 
 
 # --- Eq. 15: similarity of latent states ------------------------------------------------------
@@ -559,6 +631,11 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", default="cpu", help="c2rl.py preset of the model and batch sizes")
     p.add_argument("--out", default="similarity.png", help="histogram PNG")
+    p = sub.add_parser("baseline", help="a constant or random policy on a run's own evaluation episodes")
+    p.add_argument("run", help="run directory (config.json and metrics.jsonl are enough)")
+    p.add_argument("--action", nargs="+", type=float, default=None, metavar="A",
+                   help="a constant action, one value per dimension in [-1, 1] (default: uniform random actions)")
+    p.add_argument("--seed", type=int, default=0, help="generator of the random actions")
     p = sub.add_parser("summary", help="summary.md of run directories: over seeds, C2RL − CVRL, per run")
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--out", default=None, help="markdown file to write (default: print only)")
@@ -585,6 +662,8 @@ def main(argv=None) -> int:
             for kind in ("positive", "negative"):
                 print(f"  {kind:<9} {r[kind]['mean']:.3f} ± {r[kind]['std']:.3f}  ({r[kind]['pairs']} pairs)")
             print(f"wrote {out}")
+        elif args.command == "baseline":
+            print(baseline_table(baseline(Path(args.run), args.action, args.seed), args.action))
         elif args.command == "summary":
             out = None if args.out is None else check_out(args.out)
             text = summary_text([Path(d) for d in args.runs])

@@ -2022,6 +2022,28 @@ def test_experiments_curve_of_seeds_evaluated_at_different_steps_and_the_summary
     assert cells[9] == "20.0 ± 10.0"  # final: 30 and 10
 
 
+def test_baseline_plays_the_runs_own_evaluation_episodes(tmp_path, monkeypatch, capsys):
+    # an agent that evaluates with a constant action: the baseline of that action must reproduce its
+    # evaluation returns, evaluation by evaluation (same seeds, same episodes, same initial states)
+    monkeypatch.setattr(c2rl.AgentPolicy, "__call__", lambda self, obs: np.array([-1.0, 0.5], np.float32))
+    cfg = tiny_cfg(tmp_path, task="reacher_easy", steps=600, eval_episodes=2)
+    c2rl.train(cfg, quiet=True)
+    evals = [r["eval_return"] for r in read_metrics(cfg.logdir) if "eval_return" in r]
+    steps, run_returns, policy_returns = experiments.baseline(Path(cfg.logdir), [-1, 0.5])["eval_return"]
+    assert len(evals) == 4 and len(set(evals)) > 1  # the targets differ from evaluation to evaluation
+    np.testing.assert_allclose(run_returns, evals)
+    np.testing.assert_allclose(policy_returns, evals, rtol=1e-5)
+    assert not np.allclose(experiments.baseline(Path(cfg.logdir), [1, 1])["eval_return"][2], evals)
+    random = experiments.baseline(Path(cfg.logdir))["eval_return"][2]
+    assert random.shape == (4,) and np.all(np.isfinite(random))
+    assert experiments.main(["baseline", cfg.logdir, "--action", "-1", "0.5"]) == 0
+    assert "beside --action -1 0.5 on the same episodes" in capsys.readouterr().out
+    for bad in (["-1"], ["2", "0"]):
+        assert experiments.main(["baseline", cfg.logdir, "--action", *bad]) == 2
+        err = capsys.readouterr().err
+        assert "--action" in err and len(err.strip().splitlines()) == 1
+
+
 def test_summary_interval_of_the_mean_score_and_the_table_of_runs(tmp_path, capsys):
     from scipy import stats
     scores = [10.0, 13.0, 22.0]
