@@ -966,19 +966,21 @@ class AgentPolicy:
         return action.cpu().numpy()
 
 
-def run_episode(env: DMCEnv, policy) -> dict:
+def run_episode(env: DMCEnv, policy, render: bool = True) -> dict:
     """One episode of `policy` (RandomPolicy or AgentPolicy) -> {"obs" [L+1, H, W, 3] uint8,
-    "action" [L+1, A], "reward" [L+1]}; step 0 holds the first frame, a zero action and reward."""
-    obs = env.reset()
+    "action" [L+1, A], "reward" [L+1]}; step 0 holds the first frame, a zero action and reward.
+    render=False: physics only, for a policy that ignores frames; no "obs"."""
+    obs = env.reset(render)
     policy.reset()
     ep = {"obs": [obs], "action": [np.zeros(env.action_dim, np.float32)], "reward": [np.float32(0)]}
     done = False
     while not done:
         action = policy(obs)
-        obs, reward, done = env.step(action)
+        obs, reward, done = env.step(action, render)
         ep["obs"].append(obs); ep["action"].append(action); ep["reward"].append(np.float32(reward))
-    return {"obs": np.stack(ep["obs"]), "action": np.stack(ep["action"]).astype(np.float32),
-            "reward": np.asarray(ep["reward"], np.float32)}
+    out = {"action": np.stack(ep["action"]).astype(np.float32),
+           "reward": np.asarray(ep["reward"], np.float32)}
+    return {"obs": np.stack(ep["obs"]), **out} if render else out
 
 
 def action_stats(actions: np.ndarray) -> dict:
@@ -1014,12 +1016,11 @@ class Run:
         self.cfg, self.device = cfg, device
         self.env = DMCEnv.from_config(cfg, backgrounds["train"])
         # evaluation: the held-out videos first, then (asked for) the training videos' own playback
-        offsets = EVAL_SEED_OFFSETS
         self.eval_envs = {"eval_return": DMCEnv.from_config(cfg, backgrounds["test"],
-                                                            offsets["eval_return"])}
+                                                            EVAL_SEED_OFFSETS["eval_return"])}
         if cfg.eval_train_videos and backgrounds["train"] is not None:
             self.eval_envs["eval_return_train"] = DMCEnv.from_config(
-                cfg, backgrounds["train"].fork(), offsets["eval_return_train"])
+                cfg, backgrounds["train"].fork(), EVAL_SEED_OFFSETS["eval_return_train"])
         self.agent = Agent(cfg, self.env.action_dim).to(device)
         self.opts = make_optimizers(self.agent, cfg)
         self.replay = Replay(np.random.default_rng(cfg.seed), cfg.return_window)

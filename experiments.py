@@ -188,10 +188,11 @@ def reference_policy(action, action_dim: int, seed: int = 0):
 
 
 def baseline(run_dir: Path, action=None, seed: int = 0) -> dict:
-    """A constant action (or, action None, uniform random actions) on a run's own evaluation episodes -> {row name: (env steps, the run's
-    evaluation returns, the policy's)}: the same environments (cfg.seed + c2rl.EVAL_SEED_OFFSETS),
-    cfg.eval_episodes episodes per evaluation, so the same initial states (targets, poses) one by
-    one; physics only, no frames (a background changes the pixels, never the physics)."""
+    """A constant action (or, action None, uniform random actions) on a run's own evaluation
+    episodes -> {row name: (env steps, the run's evaluation returns, the policy's)}: the same
+    environments (cfg.seed + c2rl.EVAL_SEED_OFFSETS), cfg.eval_episodes episodes per evaluation,
+    so the same initial states (targets, poses) one by one; physics only, no frames (a background
+    changes the pixels, never the physics)."""
     run = read_run(run_dir)
     names = {f.name for f in c2rl.dataclasses.fields(c2rl.Config)}
     cfg = c2rl.Config(**{k: v for k, v in run["config"].items() if k in names})
@@ -202,18 +203,8 @@ def baseline(run_dir: Path, action=None, seed: int = 0) -> dict:
             continue  # not evaluated on the training videos
         env = c2rl.DMCEnv.from_config(cfg, None, offset)
         act = reference_policy(action, env.action_dim, seed)
-        returns = []
-        for _ in rows[name]:
-            episode_returns = []
-            for _ in range(cfg.eval_episodes):
-                env.reset(render=False)
-                act.reset()
-                total, done = 0.0, False
-                while not done:
-                    _, reward, done = env.step(act(None), render=False)
-                    total += reward
-                episode_returns.append(total)
-            returns.append(np.mean(episode_returns))
+        returns = [np.mean([c2rl.run_episode(env, act, render=False)["reward"].sum()
+                            for _ in range(cfg.eval_episodes)]) for _ in rows[name]]
         curves[name] = (run["steps"], rows[name], np.array(returns))
     return curves
 
