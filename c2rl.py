@@ -1524,9 +1524,22 @@ class RunDir:
             log.flush_tensorboard()  # events reach TensorBoard only once a checkpoint covers them
 
 
+# their versions change rendering and physics, so they change results: run.json records them
+PHYSICS_PACKAGES = ("mujoco", "dm_control", "numpy")
+
+
+def installed_version(name: str) -> str | None:
+    """The installed distribution's version (None when it is not installed)."""
+    from importlib import metadata
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return None
+
+
 def provenance(device: torch.device, precision: str) -> dict:
     """What produced a run: the code's git commit and whether its tracked files had local changes
-    (None outside a git checkout), torch, Python, the CPU model and the flags that decide bf16
+    (None outside a git checkout), torch, Python, PHYSICS_PACKAGES' versions, the CPU model and the flags that decide bf16
     (AMX, AVX-512 BF16) and fp32 speed (AVX-512F, AVX2), torch's thread count, the precision."""
     here = Path(__file__).resolve().parent
 
@@ -1548,6 +1561,7 @@ def provenance(device: torch.device, precision: str) -> dict:
     flags = set(field_of("flags").split())
     return {"commit": commit, "local_changes": None if changes is None else bool(changes),
             "torch": torch.__version__, "python": platform.python_version(),
+            **{name: installed_version(name) for name in PHYSICS_PACKAGES},
             "cpu": field_of("model name").strip() or platform.processor() or platform.machine(),
             "cpu_flags": {f: f in flags for f in ("amx_bf16", "avx512_bf16", "avx512f", "avx2")},
             "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,

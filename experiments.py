@@ -577,9 +577,35 @@ def runs_table(run_dirs: list[Path]) -> str:
     return "\n".join(lines)
 
 
+RECORDED_VERSIONS = ("python", "torch", *c2rl.PHYSICS_PACKAGES)
+
+
+def versions_note(run_dirs: list[Path]) -> str:
+    """One line per recorded version (run.json: Python, torch, c2rl.PHYSICS_PACKAGES) that differs
+    between the starts of the runs tabulated, naming the runs of each value; "" when none differs
+    (a start that did not record a version is left out of that version's comparison)."""
+    seen = {name: defaultdict(list) for name in RECORDED_VERSIONS}
+    for d in run_dirs:
+        try:
+            starts = json.loads((Path(d) / "run.json").read_text())["runs"]
+        except (OSError, json.JSONDecodeError, KeyError, TypeError):
+            continue
+        for start in starts if isinstance(starts, list) else []:
+            for name in RECORDED_VERSIONS:
+                value = start.get(name) if isinstance(start, dict) else None
+                if value is not None and Path(d).name not in seen[name][value]:
+                    seen[name][value].append(Path(d).name)
+    lines = [f"- {name}: " + "; ".join(f"{v} ({', '.join(runs)})" for v, runs in values.items())
+             for name, values in seen.items() if len(values) > 1]
+    return ("The runs tabulated differ in recorded versions (these change rendering, physics or "
+            "numerics, so results may differ with them):\n" + "\n".join(lines)) if lines else ""
+
+
 def summary_text(run_dirs: list[Path]) -> str:
-    """summary.md: the table over seeds, C2RL − CVRL, and the table of runs."""
-    return "\n\n".join((summary_table(run_dirs), comparison_table(run_dirs), runs_table(run_dirs)))
+    """summary.md: the table over seeds, C2RL − CVRL, the table of runs, and where the runs' recorded
+    versions differ."""
+    parts = (summary_table(run_dirs), comparison_table(run_dirs), runs_table(run_dirs), versions_note(run_dirs))
+    return "\n\n".join(p for p in parts if p)
 
 
 def comparison_table(run_dirs: list[Path]) -> str:

@@ -6,6 +6,7 @@ order of c2rl.py: config, one section per equation, networks, world model, behav
 optimisation, replay, environment, the loop, CLI; then runs and resume, natural backgrounds,
 experiments.py and bench_c2rl.py."""
 import dataclasses
+import importlib.metadata
 import json
 import math
 import os
@@ -35,6 +36,45 @@ torch.set_num_threads(2)
 
 HERE = Path(__file__).parent
 floats = st.floats(-10, 10, allow_nan=False, width=32)
+
+
+# --- the environment the spec runs in -------------------------------------------------------------
+
+def lock_mismatches(lock_text: str, installed) -> list[str]:
+    """requirements.txt's `name==version` pins against installed(name) -> 'name: installed X,
+    lock Y' for each pin that differs (None: not installed)."""
+    out = []
+    for line in lock_text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if "==" not in line:
+            continue
+        name, want = (part.strip() for part in line.split("==", 1))
+        have = installed(name)
+        if have != want:
+            out.append(f"{name}: installed {have or 'nothing'}, lock {want}")
+    return out
+
+
+def installed_or_none(name: str):
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def test_lock_reader_names_each_pin_that_differs_and_only_those():
+    lock = "# header\nfoo==1.0\n    # via bar\nbar==2.0+cpu\nbaz==3\n"
+    versions = {"foo": "1.0", "bar": "2.0"}
+    assert lock_mismatches(lock, versions.get) == ["bar: installed 2.0, lock 2.0+cpu",
+                                                   "baz: installed nothing, lock 3"]
+
+
+def test_installed_packages_are_the_lock():
+    """Every distribution requirements.txt pins is installed at its pinned version."""
+    lock = (HERE / "requirements.txt").read_text()
+    assert sum("==" in line for line in lock.splitlines()) > 30  # the whole closure, not a short list
+    bad = lock_mismatches(lock, installed_or_none)
+    assert not bad, f"installed packages differ from requirements.txt ({'; '.join(bad)}): run pip install -r requirements.txt"
 
 
 # --- helpers and float64 oracles, written out by hand ---------------------------------------------
@@ -1244,6 +1284,8 @@ def test_run_json_records_the_code_the_machine_and_every_start_of_the_run(tmp_pa
         assert r["commit"] == (git.stdout.strip() if git.returncode == 0 else None)
         assert isinstance(r["local_changes"], bool) or r["commit"] is None
         assert r["torch"] == torch.__version__ and r["device"] == "cpu" and r["cpu"]
+        assert [r[name] for name in ("mujoco", "dm_control", "numpy")] == [
+            importlib.metadata.version(name) for name in ("mujoco", "dm-control", "numpy")]
         assert r["precision"] == json.loads((Path(cfg.logdir) / "config.json").read_text())["precision"]
         assert (r["cpu_flags"]["amx_bf16"] or r["cpu_flags"]["avx512_bf16"]) == c2rl.cpu_has_bf16_units()
     c2rl.train(dataclasses.replace(cfg, resume=cfg.logdir, steps=300), quiet=True)  # finished: nothing changes
@@ -2065,6 +2107,22 @@ def test_summary_interval_of_the_mean_score_and_the_table_of_runs(tmp_path, caps
     text = (tmp_path / "summary.md").read_text()
     assert experiments.summary_table(dirs) in text and experiments.runs_table(dirs) in text
     assert text.strip() in capsys.readouterr().out
+
+
+def test_summary_says_where_the_runs_recorded_versions_differ(tmp_path, capsys):
+    versions = {"a": [{"mujoco": "4.0.1", "numpy": "2.4.6"}], "b": [{"mujoco": "4.0.1", "numpy": "2.4.6"}],
+                "c": [{"mujoco": "4.0.1", "numpy": "2.4.6"}, {"mujoco": "4.1.0", "numpy": "2.4.6"}],
+                "old": [{"numpy": "2.4.6"}]}  # an older run.json: no mujoco recorded, left out of that comparison
+    for name, starts in versions.items():
+        write_run(tmp_path / name, {"task": "reacher_easy", "method": "c2rl", "beta": 1.5, "seed": 0, "steps": 1000},
+                  [{"env_steps": s, "eval_return": 1.0} for s in (0, 1000)])
+        (tmp_path / name / "run.json").write_text(json.dumps({"runs": [{"env_steps": 0, **v} for v in starts]}))
+    dirs = sorted(tmp_path.iterdir())
+    note = experiments.versions_note(dirs)
+    assert note.splitlines()[1:] == ["- mujoco: 4.0.1 (a, b, c); 4.1.0 (c)"]  # numpy is the same everywhere
+    assert experiments.versions_note(dirs[:2]) == "" and experiments.versions_note([dirs[0], dirs[3]]) == ""
+    assert experiments.main(["summary", *map(str, dirs), "--out", str(tmp_path / "summary.md")]) == 0
+    assert note in (tmp_path / "summary.md").read_text()
 
 
 def test_experiments_welch_interval_and_the_comparison_reading(tmp_path):
