@@ -9,8 +9,10 @@ repetitions after a warm-up.
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import resource
+import sys
 import time
 
 import numpy as np
@@ -139,8 +141,8 @@ def main():
     p.add_argument("--profile", default=None, metavar="PRESET:PRECISION",
                    help="only print the per-operator profile of one update, e.g. paper:bf16")
     args = p.parse_args()
-    if args.repeats < 1 or args.warmup < 0 or args.threads < 0:
-        p.error("--repeats must be >= 1, --warmup >= 0 and --threads >= 0")
+    if args.repeats < 1 or args.warmup < 0 or not 0 <= args.threads <= 4096:
+        p.error("--repeats must be >= 1, --warmup >= 0 and --threads in [0, 4096]")
     try:  # everything checked before minutes of timing
         device = c2rl.resolve_device(args.device)
         c2rl.task_parts(args.task)
@@ -151,6 +153,10 @@ def main():
     torch.set_num_threads(threads)
     torch.manual_seed(0)
 
+    busy = c2rl.busy_cores()
+    if busy is not None and busy >= 0.5:  # a shared machine reads like a slow one: say which it is
+        print(f"warning: {busy:.1f} of {os.cpu_count()} cores busy with other processes at the start: "
+              f"the figures below measure a shared machine, not this one idle", file=sys.stderr, flush=True)
     if args.profile:
         preset, _, precision = args.profile.partition(":")
         if preset not in ("paper", "cpu") or precision not in ("fp32", "bf16"):
@@ -159,7 +165,7 @@ def main():
         return
     r = {"machine": f"{platform.processor() or platform.machine()}, {threads} CPU threads"
                     + (f", {torch.cuda.get_device_name()}" if device.type == "cuda" else ""),
-         "device": str(device)}
+         "device": str(device), "busy_cores_at_start": busy}
     auto, why = c2rl.resolve_precision("auto", device)
     r["precision_auto"] = f"{auto} ({why})"
     precisions, note = timed_precisions(device, args.bf16)

@@ -439,22 +439,23 @@ class RSSM(nn.Module):
     def prior(self, deter):
         return self._gaussian(self.prior_net(deter))
 
-    def img_step(self, deter, stoch, action):
-        """One imagined step: (h_{t-1}, s_{t-1}, a_{t-1}) -> h_t, s_t ~ p(s_t | h_t)."""
+    def img_step(self, deter, stoch, action, noise=None):
+        """One imagined step: (h_{t-1}, s_{t-1}, a_{t-1}) -> h_t, s_t ~ p(s_t | h_t); noise [N, stoch]
+        is the sample's ε when given (an evaluation's pre-drawn noise), else drawn here."""
         deter = self.deter_step(deter, stoch, action)
         mean, std = self.prior(deter)
-        return deter, mean + std * torch.randn_like(std)
+        return deter, mean + std * (torch.randn_like(std) if noise is None else noise)
 
     def obs_step(self, deter, embed_proj):
         """q(s_t | h_t, e_t); embed_proj = post_embed(e_t), hoisted out of the time loop."""
         return self._gaussian(self.post_out(F.elu(self.post_deter(deter) + embed_proj)))
 
-    def observe_step(self, deter, stoch, action, embed_proj):
+    def observe_step(self, deter, stoch, action, embed_proj, noise=None):
         """One filtering step: (h_{t-1}, s_{t-1}, a_{t-1}, post_embed(e_t)) -> h_t,
-        s_t ~ q(s_t | h_t, e_t), and q's mean and std."""
+        s_t ~ q(s_t | h_t, e_t), and q's mean and std; noise as in img_step."""
         deter = self.deter_step(deter, stoch, action)
         mean, std = self.obs_step(deter, embed_proj)
-        return deter, mean + std * torch.randn_like(std), mean, std
+        return deter, mean + std * (torch.randn_like(std) if noise is None else noise), mean, std
 
     def observe(self, embed: torch.Tensor, action: torch.Tensor):
         """embed [T, B, E], action [T, B, A] (action[t] led to o_t) -> posterior and prior stats.
@@ -577,11 +578,11 @@ class Actor(nn.Module):
     def sample(self, feat):
         return self.draw(feat)["action"]
 
-    def draw(self, feat) -> dict:
-        """A sample a = tanh(μ + σ ε), ε ~ N(0, I), with what it was drawn from: action, mean,
-        std, noise, each [..., A]."""
+    def draw(self, feat, noise=None) -> dict:
+        """A sample a = tanh(μ + σ ε), ε ~ N(0, I) (ε = noise when given), with what it was drawn
+        from: action, mean, std, noise, each [..., A]."""
         mean, std = self(feat)
-        noise = torch.randn_like(std)
+        noise = torch.randn_like(std) if noise is None else noise
         return {"action": torch.tanh(mean + std * noise), "mean": mean, "std": std, "noise": noise}
 
     def mode(self, feat):
@@ -590,7 +591,8 @@ class Actor(nn.Module):
         return torch.tanh(self(feat)[0])
 
 
-def imagine(wm: WorldModel, actor: Actor, deter, stoch, horizon: int, first_action=None):
+def imagine(wm: WorldModel, actor: Actor, deter, stoch, horizon: int, first_action=None,
+            noise: dict | None = None):
     """Roll the prior forward from start states [N, ...] with actor samples -> (features
     [H+1, N, Z], the actor's draws: Actor.draw's dict stacked over the sampled steps, each
     [H', N, A]).
@@ -598,15 +600,18 @@ def imagine(wm: WorldModel, actor: Actor, deter, stoch, horizon: int, first_acti
     The actor sees stop_gradient(z), as in Dreamer's and CVRL's _imagine_ahead: its gradient flows
     through the dynamics and the rewards, not back through the inputs of later actions.
     first_action [N, A], when given, replaces the actor's first action (the acting step's plan), so
-    H' = H - 1 then, H' = H otherwise."""
+    H' = H - 1 then, H' = H otherwise. noise {"stoch": [H, N, stoch], "action": [H', N, A]}: the
+    ε of every sample, when given (an evaluation's pre-drawn noise); drawn here otherwise."""
     feats, draws = [features(stoch, deter)], []
     for t in range(horizon):
         if t == 0 and first_action is not None:
             action = first_action
         else:  # detach: the actor's input is a stop-gradient (Dreamer, CVRL)
-            draws.append(actor.draw(feats[-1].detach()))
+            z = feats[-1].detach()
+            draws.append(actor.draw(z) if noise is None else actor.draw(z, noise["action"][len(draws)]))
             action = draws[-1]["action"]
-        deter, stoch = wm.rssm.img_step(deter, stoch, action)
+        deter, stoch = (wm.rssm.img_step(deter, stoch, action) if noise is None else
+                        wm.rssm.img_step(deter, stoch, action, noise["stoch"][t]))
         feats.append(features(stoch, deter))
     draws = {k: torch.stack([d[k] for d in draws]) for k in draws[0]} if draws else {}
     return torch.stack(feats), draws  # [H+1, N, Z], {k: [H', N, A]}
@@ -677,39 +682,48 @@ class Agent(nn.Module):
         keras_init(self)
 
     @torch.no_grad()
-    def policy(self, obs: torch.Tensor, state, explore: bool, noise: float):
-        """One acting step: obs uint8 [H, W, 3], state (deter, stoch, prev action) -> action [A],
-        state.
+    def act(self, obs: torch.Tensor, state, explore: bool, noise: float, draws: dict | None = None):
+        """One acting step of N environments side by side: obs uint8 [N, H, W, 3], state (deter,
+        stoch, prev action, each [N, ...]) -> action [N, A], state.
 
         The actor's action (a sample while collecting, the mode tanh(μ) in evaluation), refined by
-        plan_action when plan_lr > 0; exploration noise is added after, as in CVRL. It runs in fp32
-        under any --precision: at batch 1 bf16 measured slower on the CPU (bench_c2rl.py
-        acting_ms)."""
+        plan_action when plan_lr > 0; exploration noise is added after, as in CVRL. draws {"post":
+        [N, stoch], "plan": imagine's noise}: the step's ε, when given (evaluation_noise); drawn
+        from torch's generator otherwise. Rows never mix, so each row acts as it would alone. It
+        runs in fp32 under any --precision (the acting batch is too small to gain from bf16)."""
         deter, stoch, prev_action = state
-        embed_proj = self.wm.rssm.post_embed(self.wm.encoder(obs[None]))  # [1, hidden]
-        deter, stoch, _, _ = self.wm.rssm.observe_step(deter, stoch, prev_action, embed_proj)
-        feat = features(stoch, deter)  # [1, Z]
-        action = self.actor.sample(feat) if explore else self.actor.mode(feat)  # [1, A]
+        embed_proj = self.wm.rssm.post_embed(self.wm.encoder(obs))  # [N, hidden]
+        deter, stoch, _, _ = self.wm.rssm.observe_step(deter, stoch, prev_action, embed_proj,
+                                                       None if draws is None else draws["post"])
+        feat = features(stoch, deter)  # [N, Z]
+        action = self.actor.sample(feat) if explore else self.actor.mode(feat)  # [N, A]
         if self.cfg.plan_lr > 0:
-            action = plan_action(self, deter, stoch, action, self.cfg)
+            action = plan_action(self, deter, stoch, action, self.cfg,
+                                 None if draws is None else draws["plan"])
         if explore:
             action = (action + noise * torch.randn_like(action)).clamp(-1, 1)
-        return action[0], (deter, stoch, action)
+        return action, (deter, stoch, action)
 
-    def initial_state(self, device):
-        deter, stoch = self.wm.rssm.initial(1, device)
-        return deter, stoch, torch.zeros(1, self.action_dim, device=device, dtype=deter.dtype)
+    def policy(self, obs: torch.Tensor, state, explore: bool, noise: float):
+        """One acting step of one environment: obs uint8 [H, W, 3], state -> action [A], state."""
+        action, state = self.act(obs[None], state, explore, noise)
+        return action[0], state
+
+    def initial_state(self, device, batch: int = 1):
+        deter, stoch = self.wm.rssm.initial(batch, device)
+        return deter, stoch, torch.zeros(batch, self.action_dim, device=device, dtype=deter.dtype)
 
 
-def plan_action(agent: Agent, deter, stoch, action, cfg: Config) -> torch.Tensor:
+def plan_action(agent: Agent, deter, stoch, action, cfg: Config, noise: dict | None = None
+                ) -> torch.Tensor:
     """Sec. 3: C2RL acts by MPC as CVRL does (CVRL's _trajectory_optimization): imagine H steps from
     the posterior state with `action` [N, A] first and the actor after it, then take one
     gradient-ascent step of size plan_lr on `action` along the gradient of its λ-return (Eq. 12).
-    Clamped to the action box [-1, 1], which CVRL leaves to the environment."""
+    Clamped to the action box [-1, 1], which CVRL leaves to the environment. noise: imagine's."""
     with torch.enable_grad():
         action = action.detach().requires_grad_()
         feat, _ = imagine(agent.wm, agent.actor, deter, stoch, cfg.horizon,
-                          first_action=action)  # [H+1, N, Z]
+                          first_action=action, noise=noise)  # [H+1, N, Z]
         returns, _ = imagined_returns(agent.wm, agent.value, feat, cfg)  # [H, N]
         # each row's return depends on its own action only
         grad, = torch.autograd.grad(returns[0].sum(), action)
@@ -752,9 +766,11 @@ def autocast(precision: str, device_type: str):
 
 
 def make_optimizers(agent: Agent, cfg: Config) -> dict:
-    return {"model": torch.optim.Adam(agent.wm.parameters(), cfg.model_lr),
-            "actor": torch.optim.Adam(agent.actor.parameters(), cfg.actor_lr),
-            "value": torch.optim.Adam(agent.value.parameters(), cfg.value_lr)}
+    """Adam per model, fused: one kernel over all of a model's tensors instead of about ten
+    operators per tensor (the same update up to rounding)."""
+    return {"model": torch.optim.Adam(agent.wm.parameters(), cfg.model_lr, fused=True),
+            "actor": torch.optim.Adam(agent.actor.parameters(), cfg.actor_lr, fused=True),
+            "value": torch.optim.Adam(agent.value.parameters(), cfg.value_lr, fused=True)}
 
 
 def _step(opt, params, grads, clip):
@@ -907,7 +923,8 @@ class DMCEnv:
         frame = np.ascontiguousarray(self._camera.render())  # MuJoCo's frame is a flipped view
         if self.background is not None:
             import natural_bg
-            mask = natural_bg.background_mask(self.env.physics, self.size, self.size, self.camera)
+            mask = natural_bg.background_mask(self.env.physics, self.size, self.size, self.camera,
+                                              self._camera)
             frame = natural_bg.composite(frame, mask, self.background.next())
         return frame
 
@@ -983,6 +1000,67 @@ def run_episode(env: DMCEnv, policy, render: bool = True) -> dict:
     return {"obs": np.stack(ep["obs"]), **out} if render else out
 
 
+def start_episodes(env: DMCEnv, workers: list[DMCEnv]):
+    """Make `workers` play env's next len(workers) episodes, one each: worker k takes env's task and
+    background generators as they stand before env's k-th next reset, and env is reset past them
+    (physics only), as if it had played them one after another."""
+    for worker in workers:
+        worker.env.task.random.set_state(env.env.task.random.get_state())
+        worker.bg_rng.bit_generator.state = env.bg_rng.bit_generator.state
+        env.reset(render=False)
+
+
+def evaluation_noise(cfg: Config, action_dim: int, episodes: int, steps: int) -> dict:
+    """Every ε that `episodes` evaluation episodes of up to `steps` acting steps draw, drawn at once
+    from torch's CPU generator, episode by episode: {"post": [episodes, steps, stoch] (the posterior
+    sample), and with plan_lr > 0 the plan step's imagination, "stoch": [episodes, steps, H, stoch]
+    and "action": [episodes, steps, H - 1, A]}. Each episode's noise is then the same whether it
+    plays alone or beside others."""
+    shapes = {"post": (cfg.stoch_size,)}
+    if cfg.plan_lr > 0:
+        shapes.update(stoch=(cfg.horizon, cfg.stoch_size), action=(cfg.horizon - 1, action_dim))
+    return {k: torch.randn(episodes, steps, *shape) for k, shape in shapes.items()}
+
+
+def step_draws(noise: dict, rows: torch.Tensor, t: int) -> dict:
+    """Agent.act's draws for acting step t of the episodes `rows` of evaluation_noise's tensors."""
+    draws = {"post": noise["post"][rows, t]}
+    if "stoch" in noise:  # imagine's layout: time first
+        draws["plan"] = {"stoch": noise["stoch"][rows, t].transpose(0, 1),
+                         "action": noise["action"][rows, t].transpose(0, 1)}
+    return draws
+
+
+def evaluation_episodes(agent: Agent, envs: list[DMCEnv], noise: dict, device) -> list[dict]:
+    """One episode in each of `envs`, side by side: their frames stacked through the encoder, the
+    posterior, the actor's evaluation action tanh(μ) and the plan step as one batch, each
+    environment rendering its own frame; episode i draws its ε from row i of `noise`
+    (evaluation_noise, on `device`) -> run_episode's dict per environment. An episode that ends
+    leaves the batch; the rest go on."""
+    obs = [env.reset() for env in envs]
+    eps = [{"obs": [o], "action": [np.zeros(env.action_dim, np.float32)],
+            "reward": [np.float32(0)]} for o, env in zip(obs, envs)]
+    state = agent.initial_state(device, len(envs))
+    live, t = list(range(len(envs))), 0
+    while live:
+        frames = torch.from_numpy(np.stack([obs[i] for i in live])).to(device)
+        draws = step_draws(noise, torch.tensor(live, device=device), t)
+        action, state = agent.act(frames, state, explore=False, noise=0.0, draws=draws)
+        action, going = action.cpu().numpy(), []
+        for row, i in enumerate(live):
+            obs[i], reward, done = envs[i].step(action[row])
+            eps[i]["obs"].append(obs[i]); eps[i]["action"].append(action[row])
+            eps[i]["reward"].append(np.float32(reward))
+            if not done:
+                going.append(row)
+        if len(going) < len(live):
+            state = tuple(x[going] for x in state)
+            live = [live[row] for row in going]
+        t += 1
+    return [{"obs": np.stack(ep["obs"]), "action": np.stack(ep["action"]).astype(np.float32),
+             "reward": np.asarray(ep["reward"], np.float32)} for ep in eps]
+
+
 def action_stats(actions: np.ndarray) -> dict:
     """An episode's actions [L, A] -> their mean and std over every step and dimension, and the
     fraction at the action box's edge (|a| > 0.99): a constant ±1 action is a collapsed actor."""
@@ -1021,6 +1099,11 @@ class Run:
         if cfg.eval_train_videos and backgrounds["train"] is not None:
             self.eval_envs["eval_return_train"] = DMCEnv.from_config(
                 cfg, backgrounds["train"].fork(), EVAL_SEED_OFFSETS["eval_return_train"])
+        # the environments that play an evaluation's episodes side by side (start_episodes)
+        self.eval_players = {name: [DMCEnv.from_config(cfg, None if env.background is None else env.background.fork(),
+                                                       EVAL_SEED_OFFSETS[name])
+                                    for _ in range(cfg.eval_episodes)]
+                             for name, env in self.eval_envs.items()}
         self.agent = Agent(cfg, self.env.action_dim).to(device)
         self.opts = make_optimizers(self.agent, cfg)
         self.replay = Replay(np.random.default_rng(cfg.seed), cfg.return_window)
@@ -1085,17 +1168,31 @@ def train_phase(run: Run, cfg: Config, updates: int) -> dict:
     return dict(zip(rows[0], stacked.mean(0).tolist()))
 
 
-def evaluate(run: Run, cfg: Config) -> dict:
+def evaluate(run: Run, cfg: Config, lockstep: bool = True) -> dict:
     """cfg.eval_episodes episodes with the evaluation action tanh(μ) in each evaluation
-    environment -> {"returns": {row name: mean return}, "episodes": {row name: [episodes]}}.
-    Only the held-out evaluation draws from the run's torch generator; the one on the training
-    videos draws from a fork, so asking for it leaves training unchanged."""
-    policy = AgentPolicy(run.agent, run.device, explore=False)
-    returns, episodes = {}, {}
+    environment (held-out videos, then training videos), all of them side by side as one batch
+    (lockstep=False: one after another, the same episodes and noise) -> {"returns": {row name:
+    mean return}, "episodes": {row name: [episodes]}}. The noise is drawn, held-out episodes first,
+    from a fork of the run's torch generator: an evaluation never changes what training draws, and
+    asking for the training videos leaves the held-out episodes as they were."""
+    players = []
     for name, env in run.eval_envs.items():
-        with fork_rng(run.device, enabled=name != "eval_return"):
-            episodes[name] = [run_episode(env, policy) for _ in range(cfg.eval_episodes)]
-        returns[name] = float(np.mean([ep["reward"].sum() for ep in episodes[name]]))
+        start_episodes(env, run.eval_players[name])
+        players += run.eval_players[name]
+    steps = max(env.max_steps for env in players)
+    with fork_rng(run.device):
+        drawn = [evaluation_noise(cfg, run.env.action_dim, cfg.eval_episodes, steps)
+                 for _ in run.eval_envs]
+    noise = {k: torch.cat([d[k] for d in drawn]).to(run.device) for k in drawn[0]}
+    if lockstep:
+        played = evaluation_episodes(run.agent, players, noise, run.device)
+    else:
+        played = [evaluation_episodes(run.agent, [env], {k: v[i:i + 1] for k, v in noise.items()},
+                                      run.device)[0] for i, env in enumerate(players)]
+    episodes = {name: played[i * cfg.eval_episodes:(i + 1) * cfg.eval_episodes]
+                for i, name in enumerate(run.eval_envs)}
+    returns = {name: float(np.mean([ep["reward"].sum() for ep in eps]))
+               for name, eps in episodes.items()}
     return {"returns": returns, "episodes": episodes}
 
 
@@ -1539,8 +1636,9 @@ def installed_version(name: str) -> str | None:
 
 def provenance(device: torch.device, precision: str) -> dict:
     """What produced a run: the code's git commit and whether its tracked files had local changes
-    (None outside a git checkout), torch, Python, PHYSICS_PACKAGES' versions, the CPU model and the flags that decide bf16
-    (AMX, AVX-512 BF16) and fp32 speed (AVX-512F, AVX2), torch's thread count, the precision."""
+    (None outside a git checkout), torch, Python, PHYSICS_PACKAGES' versions, the CPU model and
+    the flags that decide bf16 (AMX, AVX-512 BF16) and fp32 speed (AVX-512F, AVX2), torch's thread
+    count, the precision."""
     here = Path(__file__).resolve().parent
 
     def git(*args):
@@ -1599,6 +1697,7 @@ def open_run(cfg: Config, quiet: bool, preset_note: str = "") -> tuple[Run, "Boo
                                                          quiet=quiet)
                            for split in ("train", "test")}
         run = Run(cfg, device, backgrounds)
+        warning = "" if quiet or device.type != "cpu" else threads_warning(torch.get_num_threads())
         update_s, step_s = measure_costs(run, cfg, device)
         rundir.acquire()  # the first write: the lock file
         if rundir.ckpt is not None:
@@ -1629,7 +1728,7 @@ def open_run(cfg: Config, quiet: bool, preset_note: str = "") -> tuple[Run, "Boo
                              f"continue with --resume {rundir.path}") from None
         book = Bookkeeping(run, rundir, quiet)
         book.start(update_s, step_s, f"preset {cfg.preset}{preset_note} | precision {precision} "
-                                     f"({why_precision})")
+                                     f"({why_precision})", warning)
     except BaseException:
         rundir.release()
         raise
@@ -1648,12 +1747,14 @@ class Bookkeeping:
         self.resumed = rundir.ckpt is not None
         self.eval_return, self.progress, self.log = float("nan"), None, None
 
-    def start(self, update_s: float, step_s: float, what_ran: str):
+    def start(self, update_s: float, step_s: float, what_ran: str, warning: str = ""):
         run, cfg, counters = self.run, self.run.cfg, self.run.counters
         self.log = Logger(self.rundir.path, self.quiet, cfg)
         eta = eta_seconds(cfg, counters["env_steps"], counters["evals"], update_s, step_s)
         resuming = f"resuming at {counters['env_steps']} of " if self.resumed else ""
         if not self.quiet:
+            if warning:
+                print(f"c2rl: {warning}")
             print(f"c2rl: task {cfg.task} | method {cfg.method} | device {run.device} | "
                   f"{what_ran} | {resuming}{cfg.steps} env steps | update {update_s:.2f} s | "
                   f"acting step {1000 * step_s:.1f} ms | ETA {eta / 3600:.1f} h | "
@@ -1694,14 +1795,15 @@ class Bookkeeping:
     def evaluated(self, result: dict):
         counters, cfg = self.run.counters, self.run.cfg
         steps = sum(len(ep["reward"]) - 1 for eps in result["episodes"].values() for ep in eps)
-        self.progress.measured(step_s=self._elapsed() / steps)
+        seconds = self._elapsed()
+        self.progress.measured(step_s=seconds / steps)
         if cfg.video_every and counters["evals"] % cfg.video_every == 0:
             write_video(self.rundir.path / "videos" / f"eval_{counters['env_steps']:08d}.mp4",
                         result["episodes"]["eval_return"][0]["obs"])
         counters["evals"] += 1
         self.eval_return = result["returns"]["eval_return"]
         self.log.write({"env_steps": counters["env_steps"], **result["returns"],
-                        "wall_s": self.wall()}, self.progress.write)
+                        "eval_s": seconds, "wall_s": self.wall()}, self.progress.write)
         self._elapsed()
 
     def collected(self, result: dict):
@@ -1712,17 +1814,19 @@ class Bookkeeping:
         save_episode(self.rundir.episodes, counters["episodes"] - 1, episode)
         self.log.write({"env_steps": counters["env_steps"],
                         "train_return": float(episode["reward"].sum()),
-                        **action_stats(episode["action"][1:])})
+                        **action_stats(episode["action"][1:]), "collect_s": elapsed})
         self.progress.show((len(episode["reward"]) - 1) * self.run.cfg.action_repeat,
                            counters["env_steps"], counters["evals"], float(episode["reward"].sum()))
         self._elapsed()
 
     def trained(self, row: dict, updates: int):
         counters, returns = self.run.counters, self.run.returns
-        self.progress.measured(update_s=self._elapsed() / updates)
+        seconds = self._elapsed()
+        self.progress.measured(update_s=seconds / updates)
         fps = (counters["env_steps"] - self.done0) / (time.perf_counter() - self.t0)
         self.log.write({"env_steps": counters["env_steps"], **row, "r_min": returns.low,
-                        "r_max": returns.high, "fps": fps})
+                        "r_max": returns.high, "fps": fps, "updates": updates,
+                        "train_s": seconds})
         self._elapsed()
 
     def checkpoint(self):
@@ -1938,6 +2042,37 @@ def keep_freed_memory():
 def cpu_cores() -> int:
     """Cores this process may run on (a container's share, not the host's count)."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def busy_cores(sample_s: float = 0.3) -> float | None:
+    """Cores kept busy by other processes: the machine's non-idle share of CPU time over
+    `sample_s` seconds of this process sleeping (/proc/stat), times its core count; None where
+    /proc/stat cannot be read."""
+    def totals():
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+        return sum(fields), fields[3] + (fields[4] if len(fields) > 4 else 0)  # all, idle + iowait
+    try:
+        all0, idle0 = totals()
+        time.sleep(sample_s)
+        all1, idle1 = totals()
+        cores = sum(line.startswith("cpu") for line in Path("/proc/stat").read_text().splitlines()) - 1
+    except (OSError, ValueError, IndexError):
+        return None
+    return max(cores, 1) * (1 - (idle1 - idle0) / max(all1 - all0, 1))
+
+
+def threads_warning(threads: int) -> str:
+    """A one-line warning when `threads` exceeds the cores other processes leave idle ("" else):
+    timed updates and the ETA then read slow because the machine is shared, not slow."""
+    busy = busy_cores()
+    if busy is None or busy < 0.5:
+        return ""
+    idle = max(cpu_cores() - round(busy), 0)
+    if threads <= idle:
+        return ""
+    return (f"warning: {threads} torch thread{'s' if threads > 1 else ''} but only {idle} of "
+            f"{cpu_cores()} cores idle ({busy:.1f} busy with other processes): timings will read "
+            f"slow")
 
 
 def seed_everything(seed: int, deterministic: bool):

@@ -71,7 +71,7 @@ def read_run(run_dir: Path, metrics=()) -> dict:
                      np.array([r[name] for r in rows if name in r], float)) for name in ("eval_return", *metrics)}
     last = max((r["env_steps"] for r in rows), default=0)
     return {"dir": run_dir, "config": config, "steps": steps, "returns": returns, "returns_train": train_videos,
-            "curves": curves, "env_steps": last, "wall_s": max((r.get("wall_s", 0.0) for r in rows), default=0.0),
+            "curves": curves, "rows": rows, "env_steps": last, "wall_s": max((r.get("wall_s", 0.0) for r in rows), default=0.0),
             "finished": last >= config.get("steps", 0) and
             bool(len(steps)) and steps[-1] >= last}
 
@@ -577,6 +577,44 @@ def runs_table(run_dirs: list[Path]) -> str:
     return "\n".join(lines)
 
 
+def costs(run_dir: Path, per: int = 5000) -> dict:
+    """Where a run's time went, from the phase timings of its rows (collect_s, train_s with
+    updates, eval_s): seconds per `per` env steps of training, evaluation and collection, the
+    updates and acting steps they hold, and the run's wall time. Rows without timings (runs from
+    before they were logged) count for nothing; {} when none has them."""
+    run = read_run(Path(run_dir))
+    rows = run["rows"]
+    if not any("train_s" in r or "collect_s" in r for r in rows):
+        return {}
+    total = lambda key: float(sum(r.get(key, 0.0) for r in rows))
+    steps, repeat = max(run["env_steps"], 1), run["config"].get("action_repeat", 1)
+    scale = per / steps
+    collected = sum(1 for r in rows if "collect_s" in r)
+    return {"env_steps": run["env_steps"], "per": per, "train_s": total("train_s") * scale,
+            "updates": total("updates") * scale, "eval_s": total("eval_s") * scale,
+            "evals": sum(1 for r in rows if "eval_s" in r) * scale,
+            "collect_s": total("collect_s") * scale, "acting_steps": per / repeat if collected else 0.0,
+            "wall_s": run["wall_s"]}
+
+
+def costs_table(run_dirs: list[Path], per: int = 5000) -> str:
+    """costs() of each run as a table: per `per` env steps, seconds and share of each part."""
+    lines = [f"| run | env steps | training (s per {per // 1000}k) | evaluation | collection | share: train / eval / "
+             "collect | s per update | wall time (min) |", "|-|-|-|-|-|-|-|-|"]
+    for d in run_dirs:
+        c = costs(d, per)
+        if not c:
+            lines.append(f"| {Path(d).name} | - | no phase timings in its rows | | | | | |")
+            continue
+        parts = c["train_s"] + c["eval_s"] + c["collect_s"]
+        share = " / ".join(f"{100 * c[k] / parts:.0f}%" for k in ("train_s", "eval_s", "collect_s")) if parts else "-"
+        per_update = f"{c['train_s'] / c['updates']:.3f}" if c["updates"] else "-"
+        lines.append(f"| {Path(d).name} | {c['env_steps']} | {c['train_s']:.1f} ({c['updates']:.0f} updates) | "
+                     f"{c['eval_s']:.1f} ({c['evals']:.2f} evaluations) | {c['collect_s']:.1f} ({c['acting_steps']:.0f} acting "
+                     f"steps) | {share} | {per_update} | {c['wall_s'] / 60:.1f} |")
+    return "\n".join(lines)
+
+
 RECORDED_VERSIONS = ("python", "torch", *c2rl.PHYSICS_PACKAGES)
 
 
@@ -653,6 +691,8 @@ def main(argv=None) -> int:
     p.add_argument("--action", nargs="+", type=float, default=None, metavar="A",
                    help="a constant action, one value per dimension in [-1, 1] (default: uniform random actions)")
     p.add_argument("--seed", type=int, default=0, help="generator of the random actions")
+    p = sub.add_parser("costs", help="where run directories' time went: seconds per 5k env steps of each part")
+    p.add_argument("runs", nargs="+", help="run directories")
     p = sub.add_parser("summary", help="summary.md of run directories: over seeds, C2RL − CVRL, per run")
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--out", default=None, help="markdown file to write (default: print only)")
@@ -681,6 +721,8 @@ def main(argv=None) -> int:
             print(f"wrote {out}")
         elif args.command == "baseline":
             print(baseline_table(baseline(Path(args.run), args.action, args.seed), args.action))
+        elif args.command == "costs":
+            print(costs_table([Path(d) for d in args.runs]))
         elif args.command == "summary":
             out = None if args.out is None else check_out(args.out)
             text = summary_text([Path(d) for d in args.runs])

@@ -38,14 +38,17 @@ class VideoSourceError(ValueError):
 
 # --- masks and compositing ----------------------------------------------------------------------
 
-def background_mask(physics, height: int, width: int, camera_id: int = 0) -> np.ndarray:
-    """bool [H, W]: True where the camera sees no geom (skybox) or a plane geom."""
+def background_mask(physics, height: int, width: int, camera_id: int = 0, camera=None) -> np.ndarray:
+    """bool [H, W]: True where the camera sees no geom (skybox) or a plane geom. camera: a
+    dm_control Camera of that size and id to render with (physics.render builds one per call)."""
     import mujoco
-    seg = physics.render(height, width, camera_id=camera_id, segmentation=True)  # [H, W, 2] (id, type)
+    seg = (physics.render(height, width, camera_id=camera_id, segmentation=True) if camera is None
+           else camera.render(segmentation=True))  # [H, W, 2] (id, type)
     ids, types = seg[..., 0], seg[..., 1]
-    geom = (types == mujoco.mjtObj.mjOBJ_GEOM) & (ids >= 0)
+    # plain ints: numpy compares an array with a pybind11 enum element by element in Python
+    geom = (types == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)
     plane = np.zeros(ids.shape, bool)
-    plane[geom] = physics.model.geom_type[ids[geom]] == mujoco.mjtGeom.mjGEOM_PLANE
+    plane[geom] = physics.model.geom_type[ids[geom]] == int(mujoco.mjtGeom.mjGEOM_PLANE)
     return np.ascontiguousarray((ids == -1) | plane)
 
 

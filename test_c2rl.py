@@ -1106,6 +1106,86 @@ def test_env_rescales_actions_to_the_spec_sums_rewards_over_the_repeat_and_keeps
     assert len(ep["reward"]) == 11 and ep["reward"][0] == 0 and np.all(ep["reward"][1:] == 1.0)  # o_0, then 10 steps
 
 
+def natural_run(tmp_path, **kw):
+    cfg = tiny_cfg(tmp_path, background="natural", eval_train_videos=True, eval_episodes=3, **kw)
+    backgrounds = {split: natural_bg.load_source(None, 64, split, quiet=True) for split in ("train", "test")}
+    torch.manual_seed(0)
+    return c2rl.Run(cfg, torch.device("cpu"), backgrounds), cfg
+
+
+def test_an_evaluation_plays_the_episodes_one_environment_would_play_one_after_another(tmp_path):
+    run, cfg = natural_run(tmp_path)
+    for name, env in run.eval_envs.items():  # a twin of the evaluation environment, reset in turn
+        twin = c2rl.DMCEnv.from_config(cfg, env.background.fork(), c2rl.EVAL_SEED_OFFSETS[name])
+        for _ in range(2):  # two evaluations
+            c2rl.start_episodes(env, run.eval_players[name])
+            for player in run.eval_players[name]:
+                assert np.array_equal(player.reset(), twin.reset())  # the same initial state and video frame
+                for _ in range(3):
+                    action = np.full(env.action_dim, 0.3)
+                    assert np.array_equal(player.step(action)[0], twin.step(action)[0])
+        assert env.env.task.random.get_state()[2] == twin.env.task.random.get_state()[2]  # left where the twin is
+        assert env.bg_rng.bit_generator.state == twin.bg_rng.bit_generator.state
+
+
+def test_lockstep_evaluation_returns_each_episodes_one_at_a_time_return(tmp_path):
+    side_by_side, cfg = natural_run(tmp_path / "a")
+    alone, _ = natural_run(tmp_path / "b")
+    alone.agent.load_state_dict(side_by_side.agent.state_dict())
+    generator = torch.get_rng_state()
+    a = c2rl.evaluate(side_by_side, cfg)
+    assert torch.equal(torch.get_rng_state(), generator)  # drawn from a fork: training draws as if it had not run
+    b = c2rl.evaluate(alone, cfg, lockstep=False)
+    for name in ("eval_return", "eval_return_train"):
+        assert len(a["episodes"][name]) == 3
+        for x, y in zip(a["episodes"][name], b["episodes"][name]):
+            assert np.array_equal(x["obs"][0], y["obs"][0])
+            np.testing.assert_allclose(x["action"], y["action"], atol=1e-4)
+            assert x["reward"].sum() == pytest.approx(y["reward"].sum(), rel=1e-4, abs=1e-4)
+        assert a["returns"][name] == pytest.approx(b["returns"][name], rel=1e-4, abs=1e-4)
+    firsts = [ep["action"][1] for ep in a["episodes"]["eval_return"]]
+    assert not np.allclose(firsts[0], firsts[1])  # the episodes differ: not one episode played three times
+
+
+def test_lockstep_episodes_that_end_early_leave_the_batch_and_the_rest_go_on():
+    agent, cfg = small_agent(plan_lr=0.01)
+    envs = [fake_env([1.0] * 40, repeat=2, time_limit=20, last_at=last) for last in (None, 7, None)]
+    noise = c2rl.evaluation_noise(cfg, 2, 3, 10)
+    together = c2rl.evaluation_episodes(agent, envs, noise, "cpu")
+    assert [len(ep["reward"]) for ep in together] == [11, 5, 11]  # 7 env steps: the 4th agent step ends it
+    for i, env in enumerate(envs):
+        alone = c2rl.evaluation_episodes(agent, [env], {k: v[i:i + 1] for k, v in noise.items()}, "cpu")[0]
+        np.testing.assert_allclose(together[i]["action"], alone["action"], atol=1e-5)
+
+
+def test_training_rows_are_the_same_with_lockstep_or_one_at_a_time_evaluation(tmp_path, monkeypatch):
+    kw = dict(steps=600, eval_every=200, eval_episodes=2, deterministic=True, threads=1)
+    c2rl.train(tiny_cfg(tmp_path / "a", **kw), quiet=True)
+    real = c2rl.evaluate
+    monkeypatch.setattr(c2rl, "evaluate", lambda run, cfg: real(run, cfg, lockstep=False))
+    c2rl.train(tiny_cfg(tmp_path / "b", **kw), quiet=True)
+    rows_a, rows_b = rows_without_wall(tmp_path / "a" / "run"), rows_without_wall(tmp_path / "b" / "run")
+    assert [r for r in rows_a if "eval_return" not in r] == [r for r in rows_b if "eval_return" not in r]
+    evals = [(r["eval_return"], q["eval_return"]) for r, q in zip(rows_a, rows_b) if "eval_return" in r]
+    assert len(evals) == 4 and all(x == pytest.approx(y, rel=1e-4, abs=1e-4) for x, y in evals)
+
+
+def test_busy_cores_sees_another_process_and_the_run_warns_when_its_threads_exceed_the_idle_cores(monkeypatch):
+    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)
+        assert c2rl.busy_cores() >= 0.7  # one core spinning in another process
+    finally:
+        spinner.kill()
+        spinner.wait()
+    monkeypatch.setattr(c2rl, "cpu_cores", lambda: 2)
+    monkeypatch.setattr(c2rl, "busy_cores", lambda: 1.2)
+    assert c2rl.threads_warning(1) == ""  # one thread on the one idle core
+    assert c2rl.threads_warning(2).startswith("warning: 2 torch threads but only 1 of 2 cores idle (1.2 busy")
+    monkeypatch.setattr(c2rl, "busy_cores", lambda: 0.2)
+    assert c2rl.threads_warning(2) == ""
+
+
 def test_action_stats_of_an_episode_name_a_constant_edge_action():
     stuck = c2rl.action_stats(np.ones((50, 1), np.float32))
     assert stuck == {"action_mean": 1.0, "action_std": 0.0, "action_saturated": 1.0}
@@ -1152,12 +1232,17 @@ def test_tiny_run_trains_every_loss_row_names_its_losses_cvrl(tmp_path):
 
 def test_evaluation_episodes_use_the_evaluation_action(tmp_path, monkeypatch):
     real_run, real_episode, runs, episodes = c2rl.Run, c2rl.run_episode, [], []
+    real_act, acts = c2rl.Agent.act, []
     monkeypatch.setattr(c2rl, "Run", lambda *a, **k: runs.append(real_run(*a, **k)) or runs[-1])
     monkeypatch.setattr(c2rl, "run_episode", lambda env, policy: episodes.append((env, policy)) or real_episode(env, policy))
-    c2rl.train(tiny_cfg(tmp_path, steps=300, eval_every=200), quiet=True)
-    evals = [p for env, p in episodes if env is runs[0].eval_envs["eval_return"]]
+    monkeypatch.setattr(c2rl.Agent, "act", lambda self, obs, state, explore, noise, draws=None: acts.append(
+        (len(obs), explore, noise, draws is not None)) or real_act(self, obs, state, explore, noise, draws))
+    c2rl.train(tiny_cfg(tmp_path, steps=300, eval_every=200, eval_episodes=2), quiet=True)
+    evals = [a for a in acts if a[3]]  # the acting steps with an evaluation's pre-drawn noise
+    assert len(evals) == 3 * 50 and all(a == (2, False, 0.0, True) for a in evals)  # 3 evaluations (0, 200, the end), 2 episodes side by side
+    assert not any(env is runs[0].eval_envs["eval_return"] for env, _ in episodes)
+    assert all(a[:3] == (1, True, runs[0].cfg.expl_noise) for a in acts if not a[3])  # collection: one env, sampled
     trains = [p for env, p in episodes if env is runs[0].env]
-    assert evals and all(isinstance(p, c2rl.AgentPolicy) and p.explore is False and p.noise == 0 for p in evals)
     assert trains and all(isinstance(p, c2rl.RandomPolicy) or p.explore is True for p in trains)
     assert any(isinstance(p, c2rl.RandomPolicy) for p in trains) and any(isinstance(p, c2rl.AgentPolicy) for p in trains)
 
@@ -1230,7 +1315,7 @@ def test_the_first_line_names_the_auto_preset_the_precision_and_why(tmp_path, ca
 
 # --- runs that survive: run directory, checkpoints, resume, determinism ---------------------------
 
-WALL = ("wall_s", "fps")
+WALL = ("wall_s", "fps", "collect_s", "train_s", "eval_s")  # timings: never the same twice
 
 
 def rows_without_wall(logdir):
@@ -1424,7 +1509,7 @@ def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, t
     if where == "training phase":  # in the middle of the phase that ends at env step 300
         sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
     else:  # during the evaluation at env step 400
-        sigint_on_call(monkeypatch, "run_episode", 3, only=lambda env, policy: not getattr(policy, "explore", True))
+        sigint_on_call(monkeypatch, "step_draws", 2 * 50 + 7)  # 50 acting steps an evaluation: mid-way through the third
     with pytest.raises(c2rl.Interrupted):
         c2rl.train(cfg, quiet=True)
     monkeypatch.undo()
@@ -1715,6 +1800,21 @@ def test_natural_mask_covers_the_measured_background_fraction(task, fraction):
     mask = natural_bg.background_mask(env.env.physics, 64, 64)
     assert mask.dtype == bool and mask.shape == (64, 64)
     assert abs(mask.mean() - fraction) < 0.02
+
+
+@pytest.mark.parametrize("task", ["reacher_easy", "walker_walk"])
+def test_natural_mask_rendered_with_the_envs_own_camera_is_the_one_physics_render_gives(task):
+    from dm_control.mujoco.engine import Camera
+    env, rng = c2rl.DMCEnv(task, seed=0, action_repeat=2, time_limit=1000, fast_render=True), np.random.default_rng(0)
+    env.reset(render=False)
+    env.render()  # makes the env's camera
+    for _ in range(4):
+        env.step(rng.uniform(-1, 1, env.action_dim), render=False)
+        mask = natural_bg.background_mask(env.env.physics, 64, 64, 0, env._camera)
+        assert np.array_equal(mask, natural_bg.background_mask(env.env.physics, 64, 64))
+        assert 0.5 < mask.mean() < 1
+        # and its colour frame after a segmentation render is a fresh camera's
+        assert np.array_equal(env._camera.render(), Camera(env.env.physics, 64, 64, camera_id=0).render())
 
 
 def test_natural_default_clips_are_real_video_and_the_same_seed_gives_the_same_frames():
@@ -2067,7 +2167,9 @@ def test_experiments_curve_of_seeds_evaluated_at_different_steps_and_the_summary
 def test_baseline_plays_the_runs_own_evaluation_episodes(tmp_path, monkeypatch, capsys):
     # an agent that evaluates with a constant action: the baseline of that action must reproduce its
     # evaluation returns, evaluation by evaluation (same seeds, same episodes, same initial states)
-    monkeypatch.setattr(c2rl.AgentPolicy, "__call__", lambda self, obs: np.array([-1.0, 0.5], np.float32))
+    real = c2rl.Agent.act
+    monkeypatch.setattr(c2rl.Agent, "act", lambda self, obs, state, explore, noise, draws=None: (
+        torch.tensor([[-1.0, 0.5]]).expand(len(obs), 2), state) if draws is not None else real(self, obs, state, explore, noise))
     cfg = tiny_cfg(tmp_path, task="reacher_easy", steps=600, eval_episodes=2)
     c2rl.train(cfg, quiet=True)
     evals = [r["eval_return"] for r in read_metrics(cfg.logdir) if "eval_return" in r]
@@ -2084,6 +2186,35 @@ def test_baseline_plays_the_runs_own_evaluation_episodes(tmp_path, monkeypatch, 
         assert experiments.main(["baseline", cfg.logdir, "--action", *bad]) == 2
         err = capsys.readouterr().err
         assert "--action" in err and len(err.strip().splitlines()) == 1
+
+
+def test_costs_are_the_phase_timings_of_a_runs_rows_per_5k_env_steps(tmp_path, capsys):
+    rows = [{"env_steps": 0, "eval_return": 1.0, "eval_s": 30.0, "wall_s": 30.0},
+            *[{"env_steps": s, "train_return": 0.0, "collect_s": 4.0} for s in (1000, 2000, 3000, 4000, 5000)],
+            *[{"env_steps": s, "loss_model": 1.0, "updates": 70, "train_s": 35.0} for s in (5000, 6000)],
+            {"env_steps": 10000, "eval_return": 2.0, "eval_s": 10.0, "wall_s": 200.0}]
+    write_run(tmp_path / "r", {"task": "reacher_easy", "method": "c2rl", "beta": 1.5, "seed": 0, "steps": 10000,
+                               "action_repeat": 4}, rows)
+    c = experiments.costs(tmp_path / "r")
+    assert c["train_s"] == pytest.approx(35.0) and c["updates"] == pytest.approx(70)  # 70 s over 10k env steps
+    assert c["eval_s"] == pytest.approx(20.0) and c["collect_s"] == pytest.approx(10.0)
+    assert c["acting_steps"] == 1250 and c["wall_s"] == 200.0
+    table = experiments.costs_table([tmp_path / "r"])
+    assert "| r | 10000 | 35.0 (70 updates) | 20.0 (1.00 evaluations) | 10.0 (1250 acting steps) | 54% / 31% / 15% | 0.500 | 3.3 |" in table
+    write_run(tmp_path / "old", {"task": "reacher_easy", "method": "c2rl", "seed": 0}, [{"env_steps": 0, "eval_return": 1.0}])
+    assert experiments.costs(tmp_path / "old") == {} and "no phase timings" in experiments.costs_table([tmp_path / "old"])
+    assert experiments.main(["costs", str(tmp_path / "r")]) == 0 and table in capsys.readouterr().out
+
+
+def test_a_runs_rows_carry_each_phases_seconds(tmp_path):
+    cfg = tiny_cfg(tmp_path, steps=300)
+    c2rl.train(cfg, quiet=True)
+    rows = read_metrics(cfg.logdir)
+    assert all(r["collect_s"] > 0 for r in rows if "train_return" in r)
+    assert all(r["train_s"] > 0 and r["updates"] == cfg.train_steps for r in rows if "loss_model" in r)
+    assert all(r["eval_s"] > 0 for r in rows if "eval_return" in r)
+    c = experiments.costs(Path(cfg.logdir))
+    assert c["updates"] == pytest.approx(sum(r.get("updates", 0) for r in rows) * 5000 / 300)
 
 
 def test_summary_interval_of_the_mean_score_and_the_table_of_runs(tmp_path, capsys):
