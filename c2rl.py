@@ -1505,10 +1505,17 @@ class RunDir:
             return
         try:
             self.path.mkdir(parents=True, exist_ok=True)
-            self.lock = open(self.path / LOCK, "a+")
+            if (self.path / LOCK).is_symlink():  # the lock is the run's own file, never a link's target
+                raise ValueError(f"{self.path / LOCK} is a symbolic link, not the run's lock file; "
+                                 f"remove it and start again")
+            fd = os.open(self.path / LOCK, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0),
+                         0o644)
+            self.lock = os.fdopen(fd, "r+")
         except OSError as e:
             why = e.strerror or type(e).__name__
-            raise ValueError(f"--logdir {self.path} is not writable ({why})") from None
+            where = self.path / LOCK if self.path.is_dir() else self.path
+            raise ValueError(f"{'--resume' if self.resume else '--logdir'} {self.path}: cannot "
+                             f"write {where} ({why})") from None
         try:
             fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -1581,8 +1588,12 @@ class RunDir:
                 f.truncate(size)
         for index, path in episode_files(self.episodes):
             if index >= counters["episodes"]:
-                (self.episodes / "after_checkpoint").mkdir(exist_ok=True)
-                os.replace(path, self.episodes / "after_checkpoint" / path.name)
+                aside = self.episodes / "after_checkpoint"
+                aside.mkdir(exist_ok=True)
+                target, k = aside / path.name, 1
+                while target.exists():  # set aside by an earlier stop: never replaced
+                    target, k = aside / f"{path.stem}.{k}{path.suffix}", k + 1
+                os.replace(path, target)
 
     def stored_episodes(self, count: int, allow_missing: bool) -> list[dict]:
         """The episodes 0..count-1 the checkpoint's replay held, all read before anything is

@@ -122,10 +122,12 @@ def default_clip_paths() -> list[Path]:
 
 
 def split_files(files: list[Path], split: str) -> list[Path]:
-    """Deterministic train/test split of sorted files: every 5th file is test (the last if < 5)."""
+    """Deterministic train/test split of sorted files: every 5th file is test (the last if < 5).
+    One file cannot be split: a held-out video must not be a training one."""
     files = sorted(files)
     if len(files) == 1:
-        return files
+        raise VideoSourceError(f"{files[0].parent} holds one video ({files[0].name}): the held-out "
+                               f"split needs another; give two or more files, or train/ and test/")
     test = [f for i, f in enumerate(files) if i % 5 == 4] or files[-1:]
     return test if split == "test" else [f for f in files if f not in test]
 

@@ -1536,6 +1536,86 @@ def interrupted_run(tmp_path, monkeypatch):
     return d
 
 
+def run_files(d: Path) -> dict:
+    """{relative path: bytes} of a run directory's rows and episodes."""
+    return {p.relative_to(d).as_posix(): p.read_bytes() for p in sorted(d.rglob("*"))
+            if p.is_file() and (p.suffix == ".npz" or p.name.endswith(".jsonl"))}
+
+
+def episode_index(name: str) -> int:
+    return int(Path(name).name.split("-")[0])
+
+
+@pytest.mark.parametrize("where", ["episode boundary", "training phase", "evaluation"])
+def test_a_resume_sets_aside_exactly_what_was_written_after_the_checkpoint(where, tmp_path, monkeypatch):
+    cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
+    if where == "episode boundary":  # the 4th episode's file is written, its row and checkpoint are not
+        real, saved = c2rl.save_episode, []
+
+        def save_then_stop(directory, index, episode):
+            real(directory, index, episode)
+            saved.append(index)
+            if len(saved) == 4:
+                os.kill(os.getpid(), signal.SIGINT)
+        monkeypatch.setattr(c2rl, "save_episode", save_then_stop)
+    elif where == "training phase":
+        sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
+    else:  # mid-way through the third evaluation (50 acting steps each)
+        sigint_on_call(monkeypatch, "step_draws", 2 * 50 + 7)
+    with pytest.raises(c2rl.Interrupted):
+        c2rl.train(cfg, quiet=True)
+    monkeypatch.undo()
+    d = Path(cfg.logdir)
+    counters = c2rl.load_checkpoint(d)["counters"]
+    before, cut = run_files(d), counters["metrics_bytes"]
+    episodes = {n: b for n, b in before.items() if n.startswith("episodes/")}
+    after = {Path(n).name: b for n, b in episodes.items() if episode_index(n) >= counters["episodes"]}
+    if where != "evaluation":  # an evaluation begins right after a checkpoint: nothing to set aside
+        assert after or len(before["metrics.jsonl"]) > cut
+    c2rl.train(dataclasses.replace(cfg, resume=cfg.logdir), quiet=True)
+    now = run_files(d)
+    assert now.get("metrics.after_checkpoint.jsonl", b"") == before["metrics.jsonl"][cut:]  # exactly the rows after it
+    assert now["metrics.jsonl"][:cut] == before["metrics.jsonl"][:cut]  # nothing before it moved
+    aside = {Path(n).name: b for n, b in now.items() if n.startswith("episodes/after_checkpoint/")}
+    assert aside == after  # exactly the episodes after it, byte for byte
+    assert all(now[n] == b for n, b in episodes.items() if episode_index(n) < counters["episodes"])
+
+
+def test_an_episode_set_aside_by_an_earlier_stop_is_never_replaced(interrupted_run):
+    counters = c2rl.load_checkpoint(interrupted_run)["counters"]
+    late = [p for i, p in c2rl.episode_files(interrupted_run / "episodes") if i >= counters["episodes"]]
+    assert late
+    first = {p.name: p.read_bytes() for p in late}
+    cfg = c2rl.Config(**{**c2rl.load_checkpoint(interrupted_run)["config"], "resume": str(interrupted_run)})
+    c2rl.RunDir(cfg).set_aside_after(counters)
+    for p in late:  # a later stop leaves episodes of the same names after the same checkpoint
+        p.write_bytes(b"the second stop's " + p.name.encode())
+    c2rl.RunDir(cfg).set_aside_after(counters)
+    aside = {p.name: p.read_bytes() for p in (interrupted_run / "episodes" / "after_checkpoint").iterdir()}
+    assert len(aside) == 2 * len(late)
+    assert all(aside[name] == b for name, b in first.items())  # the first stop's, untouched
+    assert sorted(b for b in aside.values() if b.startswith(b"the second")) == sorted(
+        b"the second stop's " + p.name.encode() for p in late)
+
+
+def test_a_lock_file_that_is_a_symlink_is_refused_and_its_target_left_alone(tmp_path, capsys):
+    target = tmp_path / "precious.txt"
+    target.write_text("keep me")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / ".lock").symlink_to(target)
+    main_fails(["--preset", "tiny", "--logdir", run, "--threads", 1], capsys, "is a symbolic link")
+    assert target.read_text() == "keep me" and sorted(p.name for p in run.iterdir()) == [".lock"]
+
+
+def test_one_video_cannot_be_both_the_training_and_the_held_out_split(tmp_path):
+    clip = natural_bg.default_clip_paths()[0]
+    (tmp_path / "videos").mkdir()
+    shutil.copy(clip, tmp_path / "videos" / clip.name)
+    with pytest.raises(natural_bg.VideoSourceError, match="holds one video"):
+        natural_bg.load_source(tmp_path / "videos", 64, "test", quiet=True)
+
+
 def main_fails(argv, capsys, message, code=2):
     try:
         got = c2rl.main([str(a) for a in argv])
@@ -1876,6 +1956,7 @@ def test_natural_bad_inputs_are_one_clear_error(tmp_path):
         natural_bg.load_source(tmp_path, 64, "train", quiet=True)
     (tmp_path / "natural_train.pkl").unlink()
     (tmp_path / "broken.mp4").write_bytes(b"not a video")
+    write_clip(tmp_path / "z.mp4", [(10, 20, 30)] * 3)  # the held-out split: broken.mp4 is the training one
     with pytest.warns(UserWarning, match="broken.mp4"), pytest.raises(natural_bg.VideoSourceError, match="broken.mp4"):
         natural_bg.load_source(tmp_path, 64, "train", quiet=True)
     for split in ("train", "test"):
@@ -1935,6 +2016,7 @@ def test_natural_grayscale_float_arrays_one_channel_and_the_size_limits(tmp_path
     gray = natural_bg.VideoSource([colour[0]], grayscale=True).videos[0]
     lum = (colour[0] @ np.array([0.299, 0.587, 0.114])).astype(np.uint8)
     assert all(np.array_equal(gray[..., c], lum) for c in range(3))
+    np.save(tmp_path / "g.npy", floats)  # a second file: the held-out split
     source = natural_bg.load_source(tmp_path, 64, "train", max_videos=1, max_frames=2, quiet=True)
     assert len(source.videos) == 1 and len(source.videos[0]) == 2
 
