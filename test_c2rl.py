@@ -738,6 +738,46 @@ def test_actor_entropy_is_a_monte_carlo_estimate_of_the_tanh_gaussians_entropy(m
     assert d["actor_saturated"].item() == pytest.approx(want.item(), abs=0.005)
 
 
+def test_diagnostics_against_hand_computed_values_on_inputs_that_tell_them_apart():
+    mean = torch.tensor([[0.5, -2.0], [3.0, 0.0]], dtype=torch.float64)
+    std = torch.tensor([[1.0, 2.0], [0.5, 1.0]], dtype=torch.float64)
+    noise = torch.tensor([[0.3, -1.0], [2.0, 0.1]], dtype=torch.float64)
+    # the actions as given: 0.95 and exactly 0.99 are not saturated (|a| > 0.99 is), -0.995 and 1 are
+    action = torch.tensor([[0.95, -0.995], [0.99, 1.0]], dtype=torch.float64)
+    d = c2rl.actor_diagnostics({"mean": mean, "std": std, "noise": noise, "action": action})
+    assert d["actor_saturated"].item() == 0.5
+    assert d["actor_std"].item() == pytest.approx(1.125)
+    # mean |tanh μ| = (0.4621 + 0.9640 + 0.9951 + 0) / 4: not mean |μ| (1.375), not |mean tanh μ| (0.1233)
+    assert d["actor_abs_mode"].item() == pytest.approx((math.tanh(0.5) + math.tanh(2.0) + math.tanh(3.0)) / 4)
+    u = (mean + std * noise).numpy()
+    log_pi = (-0.5 * noise.numpy() ** 2 - np.log(std.numpy()) - 0.5 * np.log(2 * np.pi)
+              - np.log(1 - np.tanh(u) ** 2)).sum(-1)
+    assert d["actor_entropy"].item() == pytest.approx(-log_pi.mean(), rel=1e-9)
+    stats = c2rl.action_stats(action.numpy().astype(np.float32))
+    assert stats["action_saturated"] == 0.5
+    assert stats["action_mean"] == pytest.approx((0.95 - 0.995 + 0.99 + 1.0) / 4, abs=1e-7)
+
+
+def test_provenance_says_whether_a_tracked_file_has_local_changes(tmp_path, monkeypatch):
+    git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), "-c", "user.email=t@t", "-c", "user.name=t", *a],
+                                    check=True, capture_output=True)
+    shutil.copy(HERE / "c2rl.py", tmp_path / "c2rl.py")
+    git("init", "-q")
+    git("add", "c2rl.py")
+    git("commit", "-qm", "c2rl")
+    monkeypatch.setattr(c2rl, "__file__", str(tmp_path / "c2rl.py"))
+    clean = c2rl.provenance(torch.device("cpu"), "fp32")
+    head = subprocess.run(["git", "-C", str(tmp_path), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert clean["commit"] == head and clean["local_changes"] is False
+    (tmp_path / "notes.txt").write_text("untracked")  # an untracked file is not a change to the code
+    assert c2rl.provenance(torch.device("cpu"), "fp32")["local_changes"] is False
+    with open(tmp_path / "c2rl.py", "a") as f:
+        f.write("# edited\n")
+    assert c2rl.provenance(torch.device("cpu"), "fp32")["local_changes"] is True
+    for name, dist in (("mujoco", "mujoco"), ("dm_control", "dm-control"), ("numpy", "numpy")):
+        assert clean[name] == importlib.metadata.version(dist)
+
+
 def test_actor_diagnostics_are_finite_where_the_actions_round_to_the_box_edge():
     mean = torch.tensor([[5.0, -5.0]])  # float32: tanh(u) rounds to ±1 for |u| > 9
     draws = {"mean": mean, "std": torch.full((1, 2), 4.0), "noise": torch.tensor([[3.0, -4.0]])}
