@@ -1111,6 +1111,7 @@ class Run:
         self.returns = ReturnRange()
         self.should_train, self.should_eval = Every(cfg.train_every), Every(cfg.eval_every)
         self.counters = {"env_steps": 0, "episodes": 0, "evals": 0, "metrics_bytes": 0,
+                         "metrics_rows": 0, "metrics_last": "", "run_id": os.urandom(8).hex(),
                          "wall_s": 0.0, "finished": False}
 
 
@@ -1428,6 +1429,14 @@ def restore_checkpoint(run: Run, ckpt: dict):
         g.bit_generator.state = rng[k]
 
 
+def rows_and_last(data: bytes) -> tuple[int, str]:
+    """metrics.jsonl's bytes -> (rows, its last whole row as text; "" when it has none)."""
+    end = data.rfind(b"\n")
+    if end < 0:
+        return 0, ""
+    return data.count(b"\n"), data[data.rfind(b"\n", 0, end) + 1:end].decode("utf-8", "replace")
+
+
 LOCK = ".lock"  # in every run directory: held (flock) by the one process writing it
 
 
@@ -1473,6 +1482,8 @@ class RunDir:
         if self.path.is_dir() and (pid := lock_holder(self.path)) is not None:
             raise self._in_use(pid)
         self.ckpt = load_checkpoint(self.path) if cfg.resume else None
+        if self.ckpt is not None:
+            self.check_identity()
         if not cfg.resume:
             self._refuse_files()  # before the lock file exists: a foreign directory stays as it was
 
@@ -1552,12 +1563,39 @@ class RunDir:
             why = (e.strerror or type(e).__name__) + (f": {e.filename}" if e.filename else "")
             raise ValueError(f"--logdir {self.path} is not writable ({why})") from None
 
+    IDENTITY = ("task", "seed", "method", "background", "beta")
+
+    def check_identity(self):
+        """The checkpoint must be this directory's own: its run id is run.json's, and its task, seed,
+        method, background and β are config.json's (either file may be absent; a checkpoint from
+        before run ids carries none)."""
+        ckpt, where = self.ckpt, f"--resume {self.path}"
+        try:
+            recorded = json.loads((self.path / "run.json").read_text()).get("run_id")
+        except (OSError, ValueError, AttributeError):
+            recorded = None
+        own = ckpt["counters"].get("run_id")
+        if recorded and own and recorded != own:
+            raise ValueError(f"{where}: checkpoints/latest.pt belongs to another run (run id {own}, "
+                             f"this directory's run.json says {recorded}); nothing was changed")
+        try:
+            config = json.loads((self.path / "config.json").read_text())
+            config = config if isinstance(config, dict) else {}
+        except (OSError, ValueError):
+            config = {}
+        clash = [f"{k} {ckpt['config'].get(k)!r} (config.json: {config[k]!r})" for k in self.IDENTITY
+                 if k in config and config[k] != ckpt["config"].get(k)]
+        if clash:
+            raise ValueError(f"{where}: checkpoints/latest.pt is another run's: {', '.join(clash)}; "
+                             f"nothing was changed")
+
     def check_metrics(self, counters: dict, allow_short: bool):
         """metrics.jsonl must hold at least the bytes its checkpoint covers; allow_short goes on
         from a shorter file: the checkpoint then covers its whole rows, and set_aside_after moves
         a partial last row out."""
         size = self.metrics.stat().st_size if self.metrics.exists() else 0
         if size >= counters["metrics_bytes"]:
+            self.check_covered_rows(counters)
             return
         if not allow_short:
             raise ValueError(f"--resume {self.path}: metrics.jsonl has {size} bytes, fewer than "
@@ -1565,6 +1603,25 @@ class RunDir:
                              f"lost); --allow-short-metrics continues from the rows that are left")
         data = self.metrics.read_bytes() if size else b""
         counters["metrics_bytes"] = data.rfind(b"\n") + 1  # whole rows only
+
+    def check_covered_rows(self, counters: dict):
+        """The rows the checkpoint covers must be the rows it wrote: its byte count falls on a row
+        boundary, and (checkpoints that record them) the row count and the last covered row match,
+        so a hand edit before that point or another run's checkpoint is refused, not cut mid-row."""
+        cut = counters["metrics_bytes"]
+        if not cut:
+            return
+        data = self.metrics.read_bytes()[:cut]
+        rows, last = rows_and_last(data)
+        why = ("the checkpoint's cut falls inside a row" if not data.endswith(b"\n") else
+               f"it holds {rows} rows there, the checkpoint wrote {counters['metrics_rows']}"
+               if counters.get("metrics_rows") and rows != counters["metrics_rows"] else
+               f"row {rows} differs from the one the checkpoint covers"
+               if counters.get("metrics_last") and last != counters["metrics_last"] else "")
+        if why:
+            raise ValueError(f"--resume {self.path}: metrics.jsonl is not what its checkpoint "
+                             f"covers ({why}; edited by hand, or the checkpoint is another run's); "
+                             f"nothing was changed")
 
     def set_aside_after(self, counters: dict):
         """Rows and episodes written after the checkpoint go to *.after_checkpoint, out of the run.
@@ -1618,7 +1675,9 @@ class RunDir:
         return episodes
 
     def checkpoint(self, run: Run, log: "Logger | None", wall_s: float):
-        run.counters["metrics_bytes"] = self.metrics.stat().st_size if self.metrics.exists() else 0
+        data = self.metrics.read_bytes() if self.metrics.exists() else b""
+        run.counters["metrics_bytes"] = len(data)
+        run.counters["metrics_rows"], run.counters["metrics_last"] = rows_and_last(data)
         run.counters["wall_s"] = wall_s
         try:  # the previous checkpoint stays whole until the new one has been written in full
             atomic_write(self.path / "checkpoints" / "latest.pt",
@@ -1677,13 +1736,15 @@ def provenance(device: torch.device, precision: str) -> dict:
             "device": str(device), "threads": torch.get_num_threads(), "precision": precision}
 
 
-def record_provenance(path: Path, env_steps: int, run_info: dict):
-    """run.json: one entry per start or resume of the run ({"env_steps": where it began,
-    "started": UTC time, **provenance}), so a run continued on another machine or commit says so."""
+def record_provenance(path: Path, env_steps: int, run_info: dict, run_id: str = ""):
+    """run.json: the run's id and one entry per start or resume of the run ({"env_steps": where
+    it began, "started": UTC time, **provenance}), so a run continued on another machine or commit
+    says so."""
     runs = json.loads(path.read_text())["runs"] if path.exists() else []
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     entry = {"env_steps": env_steps, "started": started, **run_info}
-    atomic_write(path, lambda tmp: tmp.write_text(json.dumps({"runs": runs + [entry]}, indent=1)))
+    record = {"run_id": run_id, "runs": runs + [entry]} if run_id else {"runs": runs + [entry]}
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(record, indent=1)))
 
 
 def open_run(cfg: Config, quiet: bool, preset_note: str = "") -> tuple[Run, "Bookkeeping"]:
@@ -1733,7 +1794,7 @@ def open_run(cfg: Config, quiet: bool, preset_note: str = "") -> tuple[Run, "Boo
         try:
             (rundir.path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
             record_provenance(rundir.path / "run.json", run.counters["env_steps"],
-                              provenance(device, precision))
+                              provenance(device, precision), run.counters["run_id"])
         except OSError as e:
             raise ValueError(f"cannot write to {rundir.path} ({e.strerror or type(e).__name__}); "
                              f"continue with --resume {rundir.path}") from None

@@ -1621,6 +1621,45 @@ def test_a_resume_sets_aside_exactly_what_was_written_after_the_checkpoint(where
     assert all(now[n] == b for n, b in episodes.items() if episode_index(n) < counters["episodes"])
 
 
+def other_last_digit(line: bytes) -> bytes:
+    """The row with the last digit of its last value changed: the same length, still a JSON row."""
+    i = max(i for i, c in enumerate(line) if chr(c).isdigit())
+    return line[:i] + (b"1" if line[i:i + 1] != b"1" else b"2") + line[i + 1:]
+
+
+@pytest.mark.parametrize("edit", ["a duplicated row", "a blank line", "CRLF line endings", "a changed row"])
+def test_rows_changed_before_the_checkpoints_cut_are_refused_not_cut_mid_row(edit, interrupted_run, capsys):
+    path = interrupted_run / "metrics.jsonl"
+    lines = path.read_bytes().splitlines(keepends=True)
+    edited = {"a duplicated row": lambda: lines[:1] + lines,
+              "a blank line": lambda: [b"\n"] + lines,
+              "CRLF line endings": lambda: [line.replace(b"\n", b"\r\n") for line in lines],
+              "a changed row": lambda: [line if i != covered - 1 else other_last_digit(line)
+                                        for i, line in enumerate(lines)]}  # the last covered row, same length
+    covered = c2rl.load_checkpoint(interrupted_run)["counters"]["metrics_rows"]
+    edited = edited[edit]()
+    path.write_bytes(b"".join(edited))
+    before = run_files(interrupted_run)
+    main_fails(["--resume", interrupted_run], capsys, "metrics.jsonl is not what its checkpoint covers")
+    assert run_files(interrupted_run) == before and not (interrupted_run / "metrics.after_checkpoint.jsonl").exists()
+
+
+def test_a_checkpoint_of_another_run_is_refused(interrupted_run, tmp_path, capsys):
+    other = tiny_cfg(tmp_path / "other", seed=1, steps=200, threads=1)
+    c2rl.train(other, quiet=True)
+    before = run_files(interrupted_run)
+    shutil.copy(interrupted_run / "checkpoints" / "latest.pt", tmp_path / "own.pt")
+    shutil.copy(Path(other.logdir) / "checkpoints" / "latest.pt", interrupted_run / "checkpoints" / "latest.pt")
+    main_fails(["--resume", interrupted_run], capsys, "belongs to another run")
+    assert run_files(interrupted_run) == before
+    assert json.loads((interrupted_run / "config.json").read_text())["seed"] == 0
+    (interrupted_run / "run.json").unlink()  # no run id to compare: config.json still tells them apart
+    main_fails(["--resume", interrupted_run], capsys, "is another run's: seed 1 (config.json: 0)")
+    assert run_files(interrupted_run) == before
+    shutil.copy(tmp_path / "own.pt", interrupted_run / "checkpoints" / "latest.pt")
+    assert c2rl.main(["--resume", str(interrupted_run)]) == 0  # its own checkpoint resumes
+
+
 def test_an_episode_set_aside_by_an_earlier_stop_is_never_replaced(interrupted_run):
     counters = c2rl.load_checkpoint(interrupted_run)["counters"]
     late = [p for i, p in c2rl.episode_files(interrupted_run / "episodes") if i >= counters["episodes"]]
