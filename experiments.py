@@ -377,7 +377,8 @@ def grid(tasks, methods, betas, seeds, seed_first: bool = False) -> list[dict]:
     """One spec per run; CVRL has no DSCL, so β does not multiply its runs. seed_first orders the
     runs seed by seed (every method of seed 0, then of seed 1, ...), so that runs side by side
     under --parallel are the methods of one seed and their wall times compare."""
-    specs = []
+    specs = []  # each value once: a run named twice is one run, not two launched on one directory
+    tasks, methods, betas, seeds = (list(dict.fromkeys(v)) for v in (tasks, methods, betas, seeds))
     for task in tasks:
         for method in methods:
             for beta in (betas if method == "c2rl" else [None]):
@@ -412,7 +413,13 @@ def launch(spec: dict, root: Path, passthrough: list[str], log_path: str) -> int
     may have run or be running it meanwhile) -> c2rl.py's exit status, or "finished" / "running"
     when there was nothing to do."""
     cmd, status = command(spec, root, passthrough)
-    return status if status in ("finished", "running") else run_one(cmd, log_path)
+    if status in ("finished", "running"):
+        return status
+    code = run_one(cmd, log_path)
+    if code == 2:  # refused because another process took the run first: its run, not a failure
+        after = run_status(root / spec["name"])
+        return after if after in ("finished", "running") else code
+    return code
 
 
 def run_one(cmd: list[str], log_path: str) -> int:

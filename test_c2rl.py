@@ -2401,6 +2401,27 @@ def test_summary_interval_of_the_mean_score_and_the_table_of_runs(tmp_path, caps
     assert text.strip() in capsys.readouterr().out
 
 
+def test_a_sweep_names_each_run_once_and_a_run_taken_by_another_process_is_not_a_failure(tmp_path, monkeypatch):
+    names = [spec["name"] for spec in experiments.grid(["reacher_easy", "reacher_easy"], ["c2rl"], [1.5, 1.5], [0, 0, 1])]
+    assert names == ["reacher_easy__c2rl__beta1.5__seed0", "reacher_easy__c2rl__beta1.5__seed1"]
+    import fcntl
+    spec = experiments.grid(["reacher_easy"], ["c2rl"], [1.5], [0])[0]
+    run = tmp_path / spec["name"]
+    run.mkdir()
+    held = open(run / ".lock", "a+")  # another process's run: it took the lock first
+    monkeypatch.setattr(experiments, "run_status", lambda d: "new")  # free when this launch looked ...
+
+    def refused(cmd, log):  # ... taken before this launch's c2rl.py started: it is refused
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        monkeypatch.undo()
+        return 2
+    monkeypatch.setattr(experiments, "run_one", refused)
+    assert experiments.launch(spec, tmp_path, [], str(tmp_path / "log")) == "running"
+    held.close()
+    monkeypatch.setattr(experiments, "run_one", lambda cmd, log: 2)  # refused for a reason of its own
+    assert experiments.launch(spec, tmp_path, [], str(tmp_path / "log")) == 2
+
+
 def test_summary_says_where_the_runs_recorded_versions_differ(tmp_path, capsys):
     versions = {"a": [{"mujoco": "4.0.1", "numpy": "2.4.6"}], "b": [{"mujoco": "4.0.1", "numpy": "2.4.6"}],
                 "c": [{"mujoco": "4.0.1", "numpy": "2.4.6"}, {"mujoco": "4.1.0", "numpy": "2.4.6"}],
