@@ -257,7 +257,7 @@ def validate(cfg: Config) -> None:
         lambda: (0 <= cfg.lam <= 1, f"--lam must be in [0, 1], got {cfg.lam}"),
         lambda: (cfg.free_nats >= 0 and cfg.expl_noise >= 0 and cfg.grad_clip > 0,
                  "--free-nats and --expl-noise must be >= 0 and --grad-clip > 0"),
-        lambda: (cfg.threads >= 0, f"--threads must be >= 0, got {cfg.threads}"),
+        lambda: (0 <= cfg.threads <= 4096, f"--threads must be in [0, 4096], got {cfg.threads}"),
         lambda: (cfg.image_size == 64,
                  f"--image-size must be 64 (the encoder is built for 64x64), got {cfg.image_size}"),
         lambda: (cfg.camera >= 0, f"--camera must be >= 0, got {cfg.camera}"),
@@ -1262,7 +1262,8 @@ def resumed_config(given: dict) -> Config:
     RESUMABLE_CHANGES, and --precision auto, which means what the run resolved it to)."""
     if not given["resume"]:
         raise ValueError("--resume needs a run directory")
-    saved = load_checkpoint(Path(given["resume"]))["config"]
+    ckpt = load_checkpoint(Path(given["resume"]))
+    saved = ckpt["config"]
     if "logdir" in given and Path(given["logdir"]).resolve() != Path(given["resume"]).resolve():
         raise ValueError(f"--resume {given['resume']} continues the run in its own directory; "
                          f"drop --logdir {given['logdir']}")
@@ -1272,6 +1273,10 @@ def resumed_config(given: dict) -> Config:
     if clash:
         may = ", ".join(flag(k) for k in RESUMABLE_CHANGES[1:])
         raise ValueError(f"--resume {given['resume']}: {', '.join(clash)}; only {may} may change")
+    done = ckpt["counters"].get("env_steps", 0)
+    if "steps" in given and isinstance(given["steps"], int) and given["steps"] < done:
+        raise ValueError(f"--resume {given['resume']}: --steps {given['steps']} is below the {done} "
+                         f"env steps the run has done; give --steps {done} or more")
     return Config(**{**saved, **given, "logdir": given["resume"]})
 
 
@@ -1570,10 +1575,21 @@ class RunDir:
         method, background and β are config.json's (either file may be absent; a checkpoint from
         before run ids carries none)."""
         ckpt, where = self.ckpt, f"--resume {self.path}"
-        try:
-            recorded = json.loads((self.path / "run.json").read_text()).get("run_id")
-        except (OSError, ValueError, AttributeError):
-            recorded = None
+        for name in ("config.json", "run.json", "run.json.tmp", "config.json.tmp", "metrics.jsonl"):
+            if (self.path / name).is_dir():  # each is written as a file on resume: found now, not after
+                raise ValueError(f"{where}: {self.path / name} is a directory, not a file; move it "
+                                 f"aside to resume")
+        recorded, path = None, self.path / "run.json"
+        if path.exists() or path.is_symlink():  # it is rewritten on resume: its shape is checked now
+            try:
+                record = json.loads(path.read_text())
+                if not isinstance(record, dict) or not isinstance(record.get("runs"), list):
+                    raise ValueError("not {\"runs\": [...]}")
+                recorded = record.get("run_id")
+            except (OSError, ValueError) as e:
+                why = e.strerror if isinstance(e, OSError) and e.strerror else str(e).splitlines()[0][:80]
+                raise ValueError(f"{where}: {path} is unreadable ({why}); move it aside to resume "
+                                 f"(it is rewritten with this start)") from None
         own = ckpt["counters"].get("run_id")
         if recorded and own and recorded != own:
             raise ValueError(f"{where}: checkpoints/latest.pt belongs to another run (run id {own}, "

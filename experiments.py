@@ -181,7 +181,7 @@ def reference_policy(action, action_dim: int, seed: int = 0):
     if action is None:
         return c2rl.RandomPolicy(np.random.default_rng(seed), action_dim)
     action = np.asarray(action, float)
-    if action.shape != (action_dim,) or np.any(np.abs(action) > 1):
+    if action.shape != (action_dim,) or not np.all(np.abs(action) <= 1):  # NaN is not in the box
         raise ValueError(f"--action {' '.join(f'{a:g}' for a in action.ravel())}: give {action_dim} "
                          f"actions in [-1, 1], e.g. --action {' '.join(['-1'] * action_dim)}")
     return ConstantPolicy(action)

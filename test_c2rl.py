@@ -1660,6 +1660,27 @@ def test_a_checkpoint_of_another_run_is_refused(interrupted_run, tmp_path, capsy
     assert c2rl.main(["--resume", str(interrupted_run)]) == 0  # its own checkpoint resumes
 
 
+@pytest.mark.parametrize("damage,message", [
+    (lambda d: (d / "run.json").write_text("[]"), "run.json is unreadable"),
+    (lambda d: (d / "run.json").write_text("{not json"), "run.json is unreadable"),
+    (lambda d: ((d / "run.json").unlink(), (d / "run.json").mkdir()), "run.json is a directory"),
+    (lambda d: ((d / "config.json").unlink(), (d / "config.json").mkdir()), "config.json is a directory"),
+    (lambda d: (d / "run.json.tmp").mkdir(), "run.json.tmp is a directory"),
+])
+def test_what_a_resume_writes_is_checked_before_anything_changes(damage, message, interrupted_run, capsys):
+    damage(interrupted_run)
+    before = run_files(interrupted_run)
+    main_fails(["--resume", interrupted_run], capsys, message)
+    assert run_files(interrupted_run) == before and not (interrupted_run / "metrics.after_checkpoint.jsonl").exists()
+
+
+def test_resume_steps_below_the_steps_done_and_huge_threads_are_one_line(interrupted_run, capsys):
+    done = c2rl.load_checkpoint(interrupted_run)["counters"]["env_steps"]
+    main_fails(["--resume", interrupted_run, "--steps", done - 100], capsys, f"is below the {done} env steps")
+    main_fails(["--preset", "tiny", "--threads", 2 ** 40, "--logdir", interrupted_run.parent / "new"], capsys,
+               "--threads must be in [0, 4096]")
+
+
 def test_an_episode_set_aside_by_an_earlier_stop_is_never_replaced(interrupted_run):
     counters = c2rl.load_checkpoint(interrupted_run)["counters"]
     late = [p for i, p in c2rl.episode_files(interrupted_run / "episodes") if i >= counters["episodes"]]
@@ -2343,7 +2364,7 @@ def test_baseline_plays_the_runs_own_evaluation_episodes(tmp_path, monkeypatch, 
     assert random.shape == (4,) and np.all(np.isfinite(random))
     assert experiments.main(["baseline", cfg.logdir, "--action", "-1", "0.5"]) == 0
     assert "beside --action -1 0.5 on the same episodes" in capsys.readouterr().out
-    for bad in (["-1"], ["2", "0"]):
+    for bad in (["-1"], ["2", "0"], ["nan", "nan"]):
         assert experiments.main(["baseline", cfg.logdir, "--action", *bad]) == 2
         err = capsys.readouterr().err
         assert "--action" in err and len(err.strip().splitlines()) == 1
