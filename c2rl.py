@@ -58,6 +58,7 @@ import logging
 import math
 import os
 import platform
+import re
 import signal
 import subprocess
 import sys
@@ -1312,6 +1313,13 @@ def main(argv=None) -> int:
     except NonFiniteLoss as e:
         print(f"c2rl: error: {e}", file=sys.stderr)
         return 3
+    except (MemoryError, RuntimeError) as e:  # an allocation too large for this machine: one line
+        text = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if not isinstance(e, MemoryError) and "alloc" not in text.lower() and "out of memory" not in text:
+            raise
+        print(f"c2rl: error: out of memory ({text[:160]}); a smaller --batch-size or --seq-len fits",
+              file=sys.stderr)
+        return 2
     except Interrupted as e:
         print(f"c2rl: interrupted by {e}", file=sys.stderr)
         return 130
@@ -1361,8 +1369,13 @@ def save_episode(directory: Path, index: int, episode: dict):
     atomic_write(directory / name, write)
 
 
+EPISODE_NAME = re.compile(r"(\d{6,})-(\d+)\.npz")  # save_episode's {index:06d}-{steps}.npz
+
+
 def episode_files(directory: Path) -> list[tuple[int, Path]]:
-    return sorted((int(p.name.split("-")[0]), p) for p in directory.glob("[0-9]*-[0-9]*.npz"))
+    """(index, path) of the stored episodes, by index; other files (a stray 0x-1.npz) are not."""
+    return sorted((int(m.group(1)), p) for p in directory.glob("*.npz")
+                  if (m := EPISODE_NAME.fullmatch(p.name)))
 
 
 def load_checkpoint(run_dir: Path, prefix: str = "--resume ") -> dict:
@@ -1578,6 +1591,10 @@ class RunDir:
         for name in ("config.json", "run.json", "run.json.tmp", "config.json.tmp", "metrics.jsonl"):
             if (self.path / name).is_dir():  # each is written as a file on resume: found now, not after
                 raise ValueError(f"{where}: {self.path / name} is a directory, not a file; move it "
+                                 f"aside to resume")
+        for name in ("episodes", "checkpoints", "videos"):
+            if (self.path / name).exists() and not (self.path / name).is_dir():
+                raise ValueError(f"{where}: {self.path / name} is a file, not a directory; move it "
                                  f"aside to resume")
         recorded, path = None, self.path / "run.json"
         if path.exists() or path.is_symlink():  # it is rewritten on resume: its shape is checked now

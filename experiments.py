@@ -748,6 +748,9 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"experiments: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # a sweep's runs stop at their own checkpoints; started again, it resumes them
+        print("experiments: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -1666,6 +1666,7 @@ def test_a_checkpoint_of_another_run_is_refused(interrupted_run, tmp_path, capsy
     (lambda d: ((d / "run.json").unlink(), (d / "run.json").mkdir()), "run.json is a directory"),
     (lambda d: ((d / "config.json").unlink(), (d / "config.json").mkdir()), "config.json is a directory"),
     (lambda d: (d / "run.json.tmp").mkdir(), "run.json.tmp is a directory"),
+    (lambda d: (shutil.rmtree(d / "videos"), (d / "videos").write_text("")), "videos is a file"),
 ])
 def test_what_a_resume_writes_is_checked_before_anything_changes(damage, message, interrupted_run, capsys):
     damage(interrupted_run)
@@ -1679,6 +1680,20 @@ def test_resume_steps_below_the_steps_done_and_huge_threads_are_one_line(interru
     main_fails(["--resume", interrupted_run, "--steps", done - 100], capsys, f"is below the {done} env steps")
     main_fails(["--preset", "tiny", "--threads", 2 ** 40, "--logdir", interrupted_run.parent / "new"], capsys,
                "--threads must be in [0, 4096]")
+
+
+def test_a_stray_file_among_the_episodes_is_not_an_episode(tmp_path):
+    for name in ("000000-50.npz", "000012-50.npz", "0x-1.npz", "12-x.npz", "000001-50.npz.tmp"):
+        (tmp_path / name).write_bytes(b"")
+    assert [(i, p.name) for i, p in c2rl.episode_files(tmp_path)] == [(0, "000000-50.npz"), (12, "000012-50.npz")]
+
+
+def test_an_allocation_too_large_for_the_machine_is_one_line_and_writes_no_run(tmp_path):
+    r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--batch-size", "10000000",
+                        "--threads", "1", "--logdir", str(tmp_path / "run")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("c2rl: error: out of memory")
+    assert not (tmp_path / "run").exists()
 
 
 def test_an_episode_set_aside_by_an_earlier_stop_is_never_replaced(interrupted_run):
