@@ -1858,12 +1858,10 @@ class Bookkeeping:
         eta = eta_seconds(cfg, counters["env_steps"], counters["evals"], update_s, step_s)
         resuming = f"resuming at {counters['env_steps']} of " if self.resumed else ""
         if not self.quiet:
-            if warning:
-                print(f"c2rl: {warning}")
             print(f"c2rl: task {cfg.task} | method {cfg.method} | device {run.device} | "
                   f"{what_ran} | {resuming}{cfg.steps} env steps | update {update_s:.2f} s | "
                   f"acting step {1000 * step_s:.1f} ms | ETA {eta / 3600:.1f} h | "
-                  f"logdir {self.rundir.path}")
+                  f"logdir {self.rundir.path}" + (f" | {warning}" if warning else ""))
         self.progress = Progress(cfg, counters["env_steps"], update_s, step_s, self.quiet)
 
     def __enter__(self):

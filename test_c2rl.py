@@ -1226,6 +1226,15 @@ def test_busy_cores_sees_another_process_and_the_run_warns_when_its_threads_exce
     assert c2rl.threads_warning(2) == ""
 
 
+def test_the_first_line_carries_the_threads_warning(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(c2rl, "cpu_cores", lambda: 2)
+    monkeypatch.setattr(c2rl, "busy_cores", lambda: 1.6)
+    assert c2rl.main(["--preset", "tiny", "--steps", "100", "--threads", "2", "--logdir", str(tmp_path / "run")]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("c2rl: task reacher_easy") and first.endswith(
+        "| warning: 2 torch threads but only 0 of 2 cores idle (1.6 busy with other processes): timings will read slow")
+
+
 def test_action_stats_of_an_episode_name_a_constant_edge_action():
     stuck = c2rl.action_stats(np.ones((50, 1), np.float32))
     assert stuck == {"action_mean": 1.0, "action_std": 0.0, "action_saturated": 1.0}
