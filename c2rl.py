@@ -1543,8 +1543,8 @@ class RunDir:
         except OSError as e:
             why = e.strerror or type(e).__name__
             where = self.path / LOCK if self.path.is_dir() else self.path
-            raise ValueError(f"{'--resume' if self.resume else '--logdir'} {self.path}: cannot "
-                             f"write {where} ({why})") from None
+            raise ValueError(f"{'--resume' if self.resume else '--logdir'} {self.path} is not "
+                             f"writable: cannot write {where} ({why})") from None
         try:
             fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
