@@ -1594,8 +1594,8 @@ class RunDir:
                                  f"aside to resume")
         for name in ("episodes", "checkpoints", "videos"):
             if (self.path / name).exists() and not (self.path / name).is_dir():
-                raise ValueError(f"{where}: {self.path / name} is a file, not a directory; move it "
-                                 f"aside to resume")
+                raise ValueError(f"{where} is not writable: {self.path / name} is a file, not a "
+                                 f"directory; move it aside to resume")
         recorded, path = None, self.path / "run.json"
         if path.exists() or path.is_symlink():  # it is rewritten on resume: its shape is checked now
             try:

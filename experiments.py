@@ -60,9 +60,16 @@ def read_run(run_dir: Path, metrics=()) -> dict:
     rows = []
     for number, line in enumerate(lines, 1):
         try:
-            rows.append(json.loads(line))
+            row = json.loads(line)
         except json.JSONDecodeError:
             raise ValueError(f"{metrics_path} line {number} is not a JSON row: {line[:60]!r}") from None
+        bad = ("not a JSON object" if not isinstance(row, dict) else "no env_steps" if "env_steps" not in row
+               else next((f"{k} is {v!r}, not a number" for k, v in row.items()
+                          if k in ("env_steps", "eval_return", "eval_return_train", "wall_s")
+                          and (isinstance(v, bool) or not isinstance(v, (int, float)))), ""))
+        if bad:
+            raise ValueError(f"{metrics_path} line {number}: {bad}")
+        rows.append(row)
     evals = [r for r in rows if "eval_return" in r]
     steps = np.array([r["env_steps"] for r in evals], float)
     returns = np.array([r["eval_return"] for r in evals], float)
@@ -77,7 +84,9 @@ def read_run(run_dir: Path, metrics=()) -> dict:
 
 
 def group_key(config: dict) -> tuple:
-    return config["task"], config["method"], config["beta"] if config["method"] == "c2rl" else None
+    """(task, method, β; None for CVRL); a config.json without β has the default's."""
+    beta = config.get("beta", c2rl.Config.beta) if config["method"] == "c2rl" else None
+    return config["task"], config["method"], beta
 
 
 def label(key: tuple) -> str:
@@ -194,6 +203,8 @@ def baseline(run_dir: Path, action=None, seed: int = 0) -> dict:
     so the same initial states (targets, poses) one by one; physics only, no frames (a background
     changes the pixels, never the physics)."""
     run = read_run(run_dir)
+    if not len(run["returns"]):
+        raise ValueError(f"{run_dir} has no evaluation yet: nothing to set a baseline beside")
     names = {f.name for f in c2rl.dataclasses.fields(c2rl.Config)}
     cfg = c2rl.Config(**{k: v for k, v in run["config"].items() if k in names})
     rows = {"eval_return": run["returns"], "eval_return_train": run["returns_train"]}
@@ -550,7 +561,8 @@ def summary_table(run_dirs: list[Path]) -> str:
     unfinished = [r for r in map(read_run, run_dirs) if not r["finished"]]
     if unfinished:
         lines.append("\nLeft out, unfinished: " + ", ".join(
-            f"{r['dir'].name} ({r['env_steps']} of {r['config'].get('steps')} env steps)" for r in unfinished) + ".")
+            f"{r['dir'].name} ({r['env_steps']} of {r['config'].get('steps')} env steps"
+            + (", no evaluation yet)" if not len(r["returns"]) else ")") for r in unfinished) + ".")
     return "\n".join(lines)
 
 

@@ -2394,6 +2394,25 @@ def test_baseline_plays_the_runs_own_evaluation_episodes(tmp_path, monkeypatch, 
         assert "--action" in err and len(err.strip().splitlines()) == 1
 
 
+def test_summary_and_baseline_on_odd_runs_say_what_is_wrong_in_one_line(tmp_path, capsys):
+    write_run(tmp_path / "nobeta", {"task": "reacher_easy", "method": "c2rl", "seed": 0, "steps": 100},
+              [{"env_steps": s, "eval_return": 1.0} for s in (0, 100)])
+    assert experiments.group_key(experiments.read_run(tmp_path / "nobeta")["config"]) == ("reacher_easy", "c2rl", 1.5)
+    write_run(tmp_path / "noeval", {"task": "reacher_easy", "method": "c2rl", "seed": 0, "steps": 300},
+              [{"env_steps": 300, "train_return": 1.0}])
+    assert "noeval (300 of 300 env steps, no evaluation yet)" in experiments.summary_table(
+        [tmp_path / "nobeta", tmp_path / "noeval"])
+    assert experiments.main(["baseline", str(tmp_path / "noeval")]) == 2
+    assert "has no evaluation yet" in capsys.readouterr().err
+    for name, row, says in (("nosteps", {"eval_return": 1.0}, "line 2: no env_steps"),
+                            ("text", {"env_steps": 5, "eval_return": "high"}, "line 2: eval_return is 'high', not a number"),
+                            ("list", [1, 2], "line 2: not a JSON object")):
+        write_run(tmp_path / name, {"task": "reacher_easy", "method": "cvrl", "seed": 0}, [{"env_steps": 0, "eval_return": 1.0}, row])
+        assert experiments.main(["summary", str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert says in err and str(tmp_path / name / "metrics.jsonl") in err and len(err.splitlines()) == 1
+
+
 def test_costs_are_the_phase_timings_of_a_runs_rows_per_5k_env_steps(tmp_path, capsys):
     rows = [{"env_steps": 0, "eval_return": 1.0, "eval_s": 30.0, "wall_s": 30.0},
             *[{"env_steps": s, "train_return": 0.0, "collect_s": 4.0} for s in (1000, 2000, 3000, 4000, 5000)],
