@@ -984,21 +984,31 @@ class AgentPolicy:
         return action.cpu().numpy()
 
 
+def new_episode(obs, action_dim: int) -> dict:
+    """An episode's lists at step 0: the first frame, a zero action and a zero reward."""
+    return {"obs": [obs], "action": [np.zeros(action_dim, np.float32)], "reward": [np.float32(0)]}
+
+
+def stacked(ep: dict, frames: bool = True) -> dict:
+    """An episode's lists as arrays: obs [L+1, H, W, 3] uint8 (frames=False: none), action
+    [L+1, A] float32, reward [L+1] float32."""
+    out = {"action": np.stack(ep["action"]).astype(np.float32),
+           "reward": np.asarray(ep["reward"], np.float32)}
+    return {"obs": np.stack(ep["obs"]), **out} if frames else out
+
+
 def run_episode(env: DMCEnv, policy, render: bool = True) -> dict:
     """One episode of `policy` (RandomPolicy or AgentPolicy) -> {"obs" [L+1, H, W, 3] uint8,
     "action" [L+1, A], "reward" [L+1]}; step 0 holds the first frame, a zero action and reward.
     render=False: physics only, for a policy that ignores frames; no "obs"."""
     obs = env.reset(render)
     policy.reset()
-    ep = {"obs": [obs], "action": [np.zeros(env.action_dim, np.float32)], "reward": [np.float32(0)]}
-    done = False
+    ep, done = new_episode(obs, env.action_dim), False
     while not done:
         action = policy(obs)
         obs, reward, done = env.step(action, render)
         ep["obs"].append(obs); ep["action"].append(action); ep["reward"].append(np.float32(reward))
-    out = {"action": np.stack(ep["action"]).astype(np.float32),
-           "reward": np.asarray(ep["reward"], np.float32)}
-    return {"obs": np.stack(ep["obs"]), **out} if render else out
+    return stacked(ep, render)
 
 
 def start_episodes(env: DMCEnv, workers: list[DMCEnv]):
@@ -1039,8 +1049,7 @@ def evaluation_episodes(agent: Agent, envs: list[DMCEnv], noise: dict, device) -
     (evaluation_noise, on `device`) -> run_episode's dict per environment. An episode that ends
     leaves the batch; the rest go on."""
     obs = [env.reset() for env in envs]
-    eps = [{"obs": [o], "action": [np.zeros(env.action_dim, np.float32)],
-            "reward": [np.float32(0)]} for o, env in zip(obs, envs)]
+    eps = [new_episode(o, env.action_dim) for o, env in zip(obs, envs)]
     state = agent.initial_state(device, len(envs))
     live, t = list(range(len(envs))), 0
     while live:
@@ -1058,8 +1067,7 @@ def evaluation_episodes(agent: Agent, envs: list[DMCEnv], noise: dict, device) -
             state = tuple(x[going] for x in state)
             live = [live[row] for row in going]
         t += 1
-    return [{"obs": np.stack(ep["obs"]), "action": np.stack(ep["action"]).astype(np.float32),
-             "reward": np.asarray(ep["reward"], np.float32)} for ep in eps]
+    return [stacked(ep) for ep in eps]
 
 
 def action_stats(actions: np.ndarray) -> dict:
