@@ -12,8 +12,13 @@ import json
 import os
 import platform
 import resource
+import signal
 import sys
 import time
+
+if __name__ == "__main__":  # Ctrl-C while torch and dm_control load: one line, no traceback
+    signal.signal(signal.SIGINT, lambda *_: (sys.stderr.write("bench_c2rl: interrupted while starting\n"),
+                                             os._exit(130)))
 
 import numpy as np
 import torch
@@ -235,4 +240,9 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # loaded: Ctrl-C is KeyboardInterrupt again
+    try:
+        main()
+    except KeyboardInterrupt:
+        print("bench_c2rl: interrupted", file=sys.stderr)
+        sys.exit(130)

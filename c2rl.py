@@ -50,6 +50,7 @@ Run:  python c2rl.py --task reacher_easy          (see --help for every hyperpar
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import functools
@@ -1216,7 +1217,7 @@ def train(cfg: Config, quiet: bool = False, preset_note: str = "") -> dict:
     cfg, counters = run.cfg, run.counters  # cfg with the precision open_run resolved
     if counters["finished"]:
         return book.summary()
-    with book:  # signals, and the logs closed however the loop ends
+    with interruptible(), book:  # signals, and the logs closed however the loop ends
         while counters["env_steps"] < cfg.steps:
             if run.should_eval(counters["env_steps"]):
                 book.evaluated(evaluate(run, cfg))
@@ -1308,32 +1309,31 @@ def parse_config(argv=None, flags: tuple | None = None) -> Config:
 
 
 def main(argv=None) -> int:
-    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        flags = parse_flags(argv)
-        cfg = parse_config(flags=flags)
-        auto = not cfg.resume and "preset" not in flags[1]
-        note = f" (auto: {auto_preset(cfg.device)[1]})" if auto else ""
-        summary = train(cfg, preset_note=note)
-    except ValueError as e:  # bad input, or a failed write: one line, the run's files intact
-        print(f"c2rl: error: {e}", file=sys.stderr)
-        return 2
-    except NonFiniteLoss as e:
-        print(f"c2rl: error: {e}", file=sys.stderr)
-        return 3
-    except (MemoryError, RuntimeError) as e:  # an allocation too large for this machine: one line
-        text = str(e).splitlines()[0] if str(e) else type(e).__name__
-        if not isinstance(e, MemoryError) and "alloc" not in text.lower() and "out of memory" not in text:
-            raise
-        print(f"c2rl: error: out of memory ({text[:160]}); a smaller --batch-size or --seq-len fits",
-              file=sys.stderr)
-        return 2
-    except Interrupted as e:
-        print(f"c2rl: interrupted by {e}", file=sys.stderr)
-        return 130
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with interruptible():
+        try:
+            flags = parse_flags(argv)
+            cfg = parse_config(flags=flags)
+            auto = not cfg.resume and "preset" not in flags[1]
+            note = f" (auto: {auto_preset(cfg.device)[1]})" if auto else ""
+            summary = train(cfg, preset_note=note)
+        except ValueError as e:  # bad input, or a failed write: one line, the run's files intact
+            print(f"c2rl: error: {e}", file=sys.stderr)
+            return 2
+        except NonFiniteLoss as e:
+            print(f"c2rl: error: {e}", file=sys.stderr)
+            return 3
+        except (MemoryError, RuntimeError) as e:  # an allocation too large for this machine: one line
+            text = str(e).splitlines()[0] if str(e) else type(e).__name__
+            if not isinstance(e, MemoryError) and "alloc" not in text.lower() and "out of memory" not in text:
+                raise
+            print(f"c2rl: error: out of memory ({text[:160]}); a smaller --batch-size or --seq-len fits",
+                  file=sys.stderr)
+            return 2
+        except Interrupted as e:
+            again = SIGNALS_RECEIVED[1:]
+            note = f" ({', '.join(again)} again while stopping: noted, the stop finished)" if again else ""
+            print(f"c2rl: interrupted by {e}{note}", file=sys.stderr)
+            return 130
     if summary.get("already_finished"):
         print(f"c2rl: {summary['logdir']} already finished its {summary['env_steps']} env steps")
         return 0
@@ -1852,8 +1852,8 @@ class Bookkeeping:
     """What the loop hands its results to: the run directory (episodes, checkpoints, videos),
     metrics.jsonl and TensorBoard, the console line and the progress bar with its ETA. Each hook
     is told what its phase did; the phase's duration is the time since the previous hook. As a
-    context manager it turns SIGINT / SIGTERM into Interrupted and any failed write into one
-    line, both with the --resume that continues the run, and closes the logs however it ends."""
+    context manager it gives an Interrupted and any failed write the --resume that continues the
+    run, and closes the logs however it ends."""
 
     def __init__(self, run: Run, rundir: RunDir, quiet: bool):
         self.run, self.rundir, self.quiet = run, rundir, quiet
@@ -1873,8 +1873,6 @@ class Bookkeeping:
         self.progress = Progress(cfg, counters["env_steps"], update_s, step_s, self.quiet)
 
     def __enter__(self):
-        self.previous = {sig: signal.signal(sig, _interrupt)
-                         for sig in (signal.SIGINT, signal.SIGTERM)}
         self.wall0, self.t0 = self.run.counters["wall_s"], time.perf_counter()
         self.done0, self.mark = self.run.counters["env_steps"], self.t0
         return self
@@ -1883,8 +1881,6 @@ class Bookkeeping:
         self.progress.close()
         self.log.close()
         self.rundir.release()
-        for sig, handler in self.previous.items():
-            signal.signal(sig, handler)
         where = (f"at env step {self.run.counters['env_steps']}; continue with --resume "
                  f"{self.rundir.path}")
         if isinstance(error, Interrupted):
@@ -1963,8 +1959,30 @@ SIGNALS_RECEIVED = []  # names, in order: a write that failed because a signal s
 
 
 def _interrupt(signum, frame):
+    """The first SIGINT / SIGTERM raises Interrupted; a later one (a second Ctrl-C while the run
+    stops) is only noted, so the stop finishes closing its files and renderers."""
     SIGNALS_RECEIVED.append(signal.Signals(signum).name)
-    raise Interrupted(SIGNALS_RECEIVED[-1])
+    if len(SIGNALS_RECEIVED) == 1:
+        raise Interrupted(SIGNALS_RECEIVED[0])
+
+
+_HANDLING = []  # the handlers interruptible() found, while one is active
+
+
+@contextlib.contextmanager
+def interruptible():
+    """The one place signals are handled: inside, SIGINT and SIGTERM raise Interrupted (once); the
+    handlers found are restored after. A nested use is part of the outer one."""
+    if _HANDLING:
+        yield
+        return
+    SIGNALS_RECEIVED.clear()
+    _HANDLING.append({sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)})
+    try:
+        yield
+    finally:
+        for sig, handler in _HANDLING.pop().items():
+            signal.signal(sig, handler)
 
 
 # --- appendix: logging, progress, ETA and the measured costs it comes from -----------------------
@@ -2205,4 +2223,6 @@ def resolve_device(name: str) -> torch.device:
 
 
 if __name__ == "__main__":
+    for sig in (signal.SIGINT, signal.SIGTERM):  # main handles them; a late one waits for the exit
+        signal.signal(sig, signal.SIG_IGN)
     sys.exit(main())

@@ -25,11 +25,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import signal
 import subprocess
 import sys
+import tempfile
+import threading
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+if __name__ == "__main__":  # Ctrl-C while torch and dm_control load: one line, no traceback
+    signal.signal(signal.SIGINT, lambda *_: (sys.stderr.write("experiments: interrupted while starting\n"),
+                                             os._exit(130)))
 
 import numpy as np
 import torch
@@ -103,15 +111,28 @@ def mean_std_curve(runs: list[dict], metric: str = "eval_return") -> tuple[np.nd
     return grid, values.mean(0), values.std(0)
 
 
-def check_out(out) -> Path:
-    """An output file's directory must exist and the file must not be a directory (ValueError with
-    one line)."""
-    parent = Path(out).resolve().parent
+def check_out(out, flag: str = "--out") -> Path:
+    """An output file must be one this process can write, proved before any work starts by
+    creating (and removing) a file beside it: ValueError with one line if its directory is
+    missing, it is a directory, or the directory refuses a new file (read-only, full, /proc)."""
+    path = Path(out)
+    parent = path.resolve().parent
     if not parent.is_dir():
-        raise ValueError(f"--out {out}: the directory {parent} does not exist")
-    if Path(out).is_dir():
-        raise ValueError(f"--out {out} is a directory; give a file name, e.g. {Path(out) / 'curves.png'}")
-    return Path(out)
+        raise ValueError(f"{flag} {out}: the directory {parent} does not exist")
+    if path.is_dir():
+        raise ValueError(f"{flag} {out} is a directory, not a file; give a file name")
+    try:
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=f".{path.name}.", suffix=".probe") as f:
+            f.write(b"0" * 4096)  # bytes, not an empty file: a full disk fails this
+            f.flush()
+    except OSError as e:
+        raise ValueError(f"{flag} {out} cannot be written ({e.strerror or type(e).__name__})") from None
+    return path
+
+
+def save_figure(fig, out: Path):
+    """The PNG through a temp file: an existing figure is the old one or the new one, never half."""
+    c2rl.atomic_write(Path(out), lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
 
 
 def run_groups(run_dirs: list[str], names: list[str] | None = None, metrics=("eval_return",)) -> dict:
@@ -165,7 +186,7 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(out, dpi=120)
+    save_figure(fig, out)
     plt.close(fig)
     return Path(out)
 
@@ -331,7 +352,7 @@ def histogram(by_method: dict, out: Path, title: str):
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out, dpi=120)
+    save_figure(fig, out)
     plt.close(fig)
 
 
@@ -342,6 +363,8 @@ def similarity_experiment(task: str, episodes: int, updates: int, seed: int, pre
     if updates < 1 or episodes < 2:
         raise ValueError(f"--updates must be >= 1 and --episodes >= 2 (pairs come from different episodes), "
                          f"got {updates} and {episodes}")
+    if out is not None:  # before the experiment, not after it
+        check_out(out)
     if preset == "auto":  # as c2rl.py's --preset auto on this machine: the experiment runs on the CPU
         preset = c2rl.auto_preset("cpu")[0]
     c2rl.keep_freed_memory()
@@ -419,24 +442,54 @@ def command(spec: dict, root: Path, passthrough: list[str]) -> tuple[list[str], 
     return [sys.executable, str(HERE / "c2rl.py"), *spec["args"], *passthrough, *where], status
 
 
-def launch(spec: dict, root: Path, passthrough: list[str], log_path: str) -> int | str:
+def launch(spec: dict, root: Path, passthrough: list[str], log_path: str,
+           children: "Children | None" = None) -> int | str:
     """Run one grid point as its status is when its turn comes (another sweep over the same root
     may have run or be running it meanwhile) -> c2rl.py's exit status, or "finished" / "running"
-    when there was nothing to do."""
+    when there was nothing to do, or "stopped" when the sweep was interrupted before its turn."""
     cmd, status = command(spec, root, passthrough)
     if status in ("finished", "running"):
         return status
-    code = run_one(cmd, log_path)
+    code = run_one(cmd, log_path, children)
     if code == 2:  # refused because another process took the run first: its run, not a failure
         after = run_status(root / spec["name"])
         return after if after in ("finished", "running") else code
     return code
 
 
-def run_one(cmd: list[str], log_path: str) -> int:
-    """Run one c2rl.py command, its console output to log_path; -> exit status."""
+class Children:
+    """The c2rl.py processes a local sweep has running: stop() sends each SIGINT (each stops at
+    its last checkpoint, and the same sweep resumes it) and lets no more start."""
+
+    def __init__(self):
+        self.procs, self.stopping, self.lock = set(), False, threading.Lock()
+
+    def stop(self) -> int:
+        """-> how many runs were stopped."""
+        with self.lock:
+            self.stopping, procs = True, [p for p in self.procs if p.poll() is None]
+        for proc in procs:
+            proc.send_signal(signal.SIGINT)
+        for proc in procs:
+            proc.wait()
+        return len(procs)
+
+
+def run_one(cmd: list[str], log_path: str, children: Children | None = None) -> int | str:
+    """Run one c2rl.py command, its console output to log_path -> its exit status ("stopped" when
+    `children` is stopping and it never started)."""
+    children = children or Children()
     with open(log_path, "ab") as log:
-        return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=HERE).returncode
+        with children.lock:
+            if children.stopping:
+                return "stopped"
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=HERE)
+            children.procs.add(proc)
+        try:
+            return proc.wait()
+        finally:
+            with children.lock:
+                children.procs.discard(proc)
 
 
 def check_grid(tasks, methods, betas, seeds, passthrough: list[str]):
@@ -453,13 +506,32 @@ def check_grid(tasks, methods, betas, seeds, passthrough: list[str]):
             raise ValueError(f"run {spec['name']}: {e}") from None
 
 
+class SweepInterrupted(KeyboardInterrupt):
+    pass
+
+
+def check_root(root: Path):
+    """A sweep's --logdir must take its run directories, logs/, summary.md and curves.png: proved
+    before any run starts or anything is created (ValueError with one line)."""
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"--logdir {root} is a file; give a directory (one run directory per run under it)")
+    for name, kind in (("logs", "a directory"), ("summary.md", "a file"), ("curves.png", "a file")):
+        path = root / name
+        if path.exists() and path.is_dir() != (name == "logs"):
+            raise ValueError(f"--logdir {root}: {path} must be {kind}, the sweep writes there; move it aside")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        (root / "logs").mkdir(exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--logdir {root} cannot be created ({e.strerror or type(e).__name__})") from None
+    check_out(root / "logs" / "run.log", "--logdir")
+    check_out(root / "summary.md", "--logdir")
+
+
 def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], parallel: int = 1,
           ray_address: str | None = None, quiet: bool = False, seed_first: bool = False) -> dict:
     check_grid(tasks, methods, betas, seeds, passthrough)
-    if root.exists() and not root.is_dir():
-        raise ValueError(f"--logdir {root} is a file; give a directory (one run directory per run under it)")
-    root.mkdir(parents=True, exist_ok=True)
-    (root / "logs").mkdir(exist_ok=True)
+    check_root(root)
     if "--threads" not in passthrough:  # share the cores between concurrent runs
         passthrough = [*passthrough, "--threads", str(max(1, c2rl.cpu_cores() // max(1, parallel)))]
     jobs, skipped = [], []
@@ -484,8 +556,20 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
         if ray_address == "local":
             ray.shutdown()
     else:
-        with ThreadPoolExecutor(max_workers=max(1, parallel)) as pool:
-            codes = list(pool.map(lambda job: launch(job[4], root, passthrough, job[2]), jobs))
+        children, pool = Children(), ThreadPoolExecutor(max_workers=max(1, parallel))
+        try:
+            futures = [pool.submit(launch, job[4], root, passthrough, job[2], children) for job in jobs]
+            codes = [f.result() for f in futures]
+        except KeyboardInterrupt:  # no run starts after it; the running ones stop at their checkpoints
+            previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C waits for them
+            try:
+                stopped = children.stop()
+                pool.shutdown(wait=True, cancel_futures=True)
+            finally:
+                signal.signal(signal.SIGINT, previous)
+            raise SweepInterrupted(f"sweep interrupted: {stopped} running run(s) stopped at their last "
+                                   f"checkpoint, none started after; the same command resumes them") from None
+        pool.shutdown()
     for (name, *_), code in zip(jobs, codes):
         if code in ("finished", "running"):
             say(f"sweep: {name} was {code} by another process when its turn came; left to it")
@@ -495,7 +579,7 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
     dirs = [root / spec["name"] for spec in grid(tasks, methods, betas, seeds)
             if (root / spec["name"] / "metrics.jsonl").exists()]
     table = summary_text(dirs)
-    (root / "summary.md").write_text(table + "\n")
+    c2rl.atomic_write(root / "summary.md", lambda tmp: tmp.write_text(table + "\n"))
     say(table)
     if dirs:
         shown = ("eval_return", "eval_return_train") if "--eval-train-videos" in passthrough else ("eval_return",)
@@ -760,11 +844,12 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"experiments: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # a sweep's runs stop at their own checkpoints; started again, it resumes them
-        print("experiments: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:  # a sweep's runs stop at their own checkpoints; started again, it resumes them
+        print(f"experiments: {e or 'interrupted'}", file=sys.stderr)
         return 130
     return 0
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # loaded: Ctrl-C is KeyboardInterrupt again
     sys.exit(main())

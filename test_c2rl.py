@@ -1344,6 +1344,22 @@ def test_ctrl_c_while_starting_is_one_line_and_exit_130(tmp_path):
     assert proc.returncode == 130 and "Traceback" not in err and "interrupted" in err
 
 
+def test_a_second_ctrl_c_while_the_run_stops_lets_the_stop_finish(tmp_path, monkeypatch, capsys):
+    cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
+    sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
+    real_close = c2rl.Logger.close
+
+    def close_after_a_second_ctrl_c(self):  # the second Ctrl-C lands while the logs close
+        os.kill(os.getpid(), signal.SIGINT)
+        real_close(self)
+    monkeypatch.setattr(c2rl.Logger, "close", close_after_a_second_ctrl_c)
+    main_fails(["--preset", "tiny", "--logdir", cfg.logdir, "--steps", 600, "--train-steps", 20,
+                "--eval-every", 200, "--deterministic", "--threads", 1],
+               capsys, f"--resume {cfg.logdir}", code=130)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # pytest's handler is back
+    assert 0 < c2rl.load_checkpoint(Path(cfg.logdir))["counters"]["env_steps"] < 600  # resumable
+
+
 def test_cli_unknown_task_names_valid_tasks_without_traceback():
     r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--task", "nonexistent"], capture_output=True, text=True)
     assert r.returncode == 2
@@ -2246,6 +2262,56 @@ def test_sweep_with_a_bad_seed_exits_2_and_writes_nothing(tmp_path, capsys):
     assert not (tmp_path / "root").exists()
 
 
+UNWRITABLE = "/proc/c2rl-test-out"  # /proc refuses a new file, even to root
+
+
+def test_every_output_path_is_proved_writable_before_the_work_starts(tmp_path, monkeypatch, capsys):
+    run = tmp_path / "run"
+    write_run(run, {"task": "reacher_easy", "method": "c2rl", "beta": 1.5, "seed": 0, "steps": 200},
+              [{"env_steps": s, "eval_return": 1.0} for s in (0, 200)])
+
+    def never(*a, **k):
+        raise AssertionError("the work started before its output was checked")
+    monkeypatch.setattr(experiments, "encode_episodes", never)
+    monkeypatch.setattr(c2rl.DMCEnv, "from_config", never)
+    monkeypatch.setattr(experiments, "summary_text", never)
+    for argv in (["plot", str(run), "--out", f"{UNWRITABLE}.png"],
+                 ["summary", str(run), "--out", f"{UNWRITABLE}.md"],
+                 ["analyze", str(run), "--out", f"{UNWRITABLE}.png"],
+                 ["similarity", "--preset", "tiny", "--out", f"{UNWRITABLE}.png"],
+                 ["similarity", "--preset", "tiny", "--out", str(tmp_path / "missing" / "s.png")]):
+        assert experiments.main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and argv[-1] in err and "Traceback" not in err, err
+    (tmp_path / "root" / "summary.md").mkdir(parents=True)  # a sweep's outputs: before any run starts
+    for root in (tmp_path / "root", Path(UNWRITABLE)):
+        assert experiments.main(["sweep", "--tasks", "reacher_easy", "--logdir", str(root), "--preset", "tiny"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and f"--logdir {root}" in err, err
+    assert sorted(p.name for p in (tmp_path / "root").iterdir()) == ["summary.md"]  # nothing created
+
+
+def test_sweep_ctrl_c_stops_its_running_run_at_a_checkpoint_and_starts_no_other(tmp_path):
+    argv = [sys.executable, str(HERE / "experiments.py"), "sweep", "--tasks", "reacher_easy", "--seeds", "0", "1",
+            "--logdir", str(tmp_path), "--preset", "tiny", "--steps", "100000", "--threads", "1"]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # SIGINT reaches the sweep alone, not its runs
+    first, second = tmp_path / "reacher_easy__c2rl__beta1.5__seed0", tmp_path / "reacher_easy__c2rl__beta1.5__seed1"
+    try:
+        deadline = time.time() + 120
+        while not (first / "metrics.jsonl").exists() and time.time() < deadline:
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:  # a sweep that did not stop takes its runs with it
+        if proc.poll() is None:
+            subprocess.run(["pkill", "-KILL", "-f", str(tmp_path)])
+    assert proc.returncode == 130 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "1 running run(s) stopped" in err
+    assert experiments.run_status(first) == "interrupted" and not second.exists()
+    assert "c2rl: interrupted by SIGINT" in (tmp_path / "logs" / f"{first.name}.log").read_text()
+
+
 def test_offline_similarity_with_preset_auto_is_the_cpu_preset():
     r = experiments.similarity_experiment("cartpole_swingup", episodes=2, updates=1, seed=0, preset="auto", quiet=True)
     assert math.isfinite(r["c2rl"]["positive"]["mean"])
@@ -2475,14 +2541,14 @@ def test_a_sweep_names_each_run_once_and_a_run_taken_by_another_process_is_not_a
     held = open(run / ".lock", "a+")  # another process's run: it took the lock first
     monkeypatch.setattr(experiments, "run_status", lambda d: "new")  # free when this launch looked ...
 
-    def refused(cmd, log):  # ... taken before this launch's c2rl.py started: it is refused
+    def refused(cmd, log, children=None):  # ... taken before this launch's c2rl.py started: it is refused
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
         monkeypatch.undo()
         return 2
     monkeypatch.setattr(experiments, "run_one", refused)
     assert experiments.launch(spec, tmp_path, [], str(tmp_path / "log")) == "running"
     held.close()
-    monkeypatch.setattr(experiments, "run_one", lambda cmd, log: 2)  # refused for a reason of its own
+    monkeypatch.setattr(experiments, "run_one", lambda cmd, log, children=None: 2)  # refused for a reason of its own
     assert experiments.launch(spec, tmp_path, [], str(tmp_path / "log")) == 2
 
 
