@@ -9,7 +9,7 @@ reconstruction, from reward likelihood, a KL term and two contrastive losses:
           discretized limited return                                       (Eq. 5, 9, 10)
 
 Equation -> function (the tests carry the same numbers: test_eq10_..., test_eq12_...):
-    Eq. 1        RSSM.deter_step / prior / obs_step / observe_step / observe, WorldModel.reward
+    Eq. 1        RSSM.deter_step / prior / posterior / obs_step / observe, WorldModel.reward
     Eq. 4, 9     sscl_loss on sequence_logits      (SSCL, compatibility f_θ1, CVRL's layers)
     Eq. 5, 9     dscl_loss on batch_logits         (DSCL, compatibility f_θ2); cvrl_loss (CVRL)
     Eq. 9        world_model_loss, kl_normal       (the whole world-model objective)
@@ -41,8 +41,9 @@ horizon, A action size, E embedding size, D compatibility size, Z = stoch + dete
 features z_t = [s_t, h_t]. Sequences are time-major: [T, B, ...].
 
 Reading order: config -> the math -> networks -> world model -> behaviour -> optimisation ->
-replay -> environment -> the training loop -> CLI; everything after the CLI is an appendix of
-bookkeeping (run directory and resume, signals, logging and ETA, memory and threads) that changes
+replay -> environment -> the training loop (make_run, train) -> CLI (main, the one way out);
+everything after the CLI is an appendix that opens, restores and records a run directory (resume,
+logging, ETA, a shared machine), reached only through open_book and resumed_config; it changes
 nothing that is learned.
 
 Run:  python c2rl.py --task reacher_easy          (see --help for every hyperparameter)
@@ -101,7 +102,6 @@ class Config:
     seed: int = arg(0, "seed for torch, the replay sampler, exploration and the environment")
     device: str = arg("auto", "auto picks CUDA when present", ("auto", "cpu", "cuda"))
     threads: int = arg(0, "torch CPU threads (0: one per core)")
-    logdir: str = arg("", "run directory (empty: runs/{task}__{method}__seed{seed}__{time})")
     deterministic: bool = arg(False, "deterministic algorithms everywhere (slower on GPU)")
     precision: str = arg("auto", "compute precision of the networks (auto: bf16 where the device "
                                  "has bf16 units, else fp32); weights stay fp32",
@@ -112,7 +112,7 @@ class Config:
     time_limit: int = arg(1000, "environment steps per episode")
     image_size: int = arg(64, "square RGB observation size in pixels")
     camera: int = arg(0, "MuJoCo camera id rendered as the observation")
-    fast_render: bool = arg(False, "no multisampling, shadows or reflections: 5-7x faster frames, "
+    fast_render: bool = arg(False, "no multisampling, shadows or reflections: faster frames, "
                                    "different pixels")
     background: str = arg("standard", "natural: the background replaced by video (Sec. 4)",
                           ("standard", "natural"))
@@ -162,11 +162,29 @@ class Config:
     eval_episodes: int = arg(1, "episodes per evaluation")
     video_every: int = arg(5, "write an mp4 of the first episode of every k-th evaluation "
                               "(0: never)")
+
+
+@dataclass
+class RunDirFlags:
+    """Where a run is written and how a resume treats its files: bookkeeping, not learning (the
+    "run directory" group of --help; config.json and the checkpoint do not hold them)."""
+    logdir: str = arg("", "run directory (empty: runs/{task}__{method}__seed{seed}__{time})")
     resume: str = arg("", "continue the run in this directory from its checkpoints/latest.pt")
     allow_missing_episodes: bool = arg(False, "--resume: go on when stored episodes are missing or "
                                               "unreadable, with a smaller replay")
     allow_short_metrics: bool = arg(False, "--resume: go on when metrics.jsonl is shorter than its "
                                            "checkpoint says (its partial last row set aside)")
+
+
+class BadInput(ValueError):
+    """Bad flags or input files: one line and exit 2, with nothing changed."""
+    code = 2
+
+
+class WriteFailed(Exception):
+    """A write that failed (a full disk, a read-only or vanished directory): one line with the
+    --resume that continues the run, exit 2; what was written before stays intact."""
+    code = 2
 
 
 def presets(name: str, task: str) -> dict:
@@ -176,7 +194,7 @@ def presets(name: str, task: str) -> dict:
         raise ValueError("preset auto is resolved by auto_preset before presets() is called")
     if name == "paper":
         return {"return_window": 60} if task == "ball_in_cup_catch" else {}
-    if name == "cpu":  # learns on a 2-core CPU within 90 minutes (README: what it changes and why)
+    if name == "cpu":  # learns on a 2-core CPU (README: what it changes, why, what it costs)
         return {"return_window": 60 if task == "ball_in_cup_catch" else 10,
                 "action_repeat": PLANET_ACTION_REPEAT.get(domain, 2), "fast_render": True,
                 "cnn_depth": 16, "reward_size": 200, "actor_size": 200, "value_size": 200,
@@ -189,7 +207,7 @@ def presets(name: str, task: str) -> dict:
                 "steps": 300,
                 "train_every": 100, "train_steps": 2, "eval_every": 200, "eval_episodes": 1,
                 "time_limit": 100, "fast_render": True}
-    raise ValueError(f"--preset must be one of auto, paper, cpu, tiny, not {name!r}")
+    raise BadInput(f"--preset must be one of auto, paper, cpu, tiny, not {name!r}")
 
 
 def auto_preset(device: str) -> tuple[str, str]:
@@ -206,7 +224,7 @@ def task_parts(task: str) -> tuple[str, str]:
         if f"{domain}_{name}" == task:
             return domain, name
     valid = ", ".join(sorted(map("_".join, all_tasks())))
-    raise ValueError(f"--task: unknown task {task!r}; valid tasks: {valid}")
+    raise BadInput(f"--task: unknown task {task!r}; valid tasks: {valid}")
 
 
 def all_tasks():
@@ -237,9 +255,9 @@ def validate(cfg: Config) -> None:
         fits = (number if kind is float else number and isinstance(value, int) if kind is int else
                 isinstance(value, kind))
         if not fits:
-            raise ValueError(f"{flag(f.name)} must be {f.type}, got {value!r}")
+            raise BadInput(f"{flag(f.name)} must be {f.type}, got {value!r}")
         if f.metadata["choices"] and value not in f.metadata["choices"]:
-            raise ValueError(f"{flag(f.name)} must be one of {', '.join(f.metadata['choices'])}, "
+            raise BadInput(f"{flag(f.name)} must be one of {', '.join(f.metadata['choices'])}, "
                              f"not {value!r}")
     task_parts(cfg.task)
     checks = [
@@ -275,7 +293,7 @@ def validate(cfg: Config) -> None:
     for check in checks:
         ok, message = check()
         if not ok:
-            raise ValueError(message)
+            raise BadInput(message)
 
 
 # --- the paper's math: pure functions -------------------------------------------------------------
@@ -376,7 +394,7 @@ class Encoder(nn.Module):
         self.convs = nn.ModuleList(nn.Conv2d(a, b, 4, 2) for a, b in zip(chans, chans[1:]))
         self.out_size = 8 * depth * 2 * 2
         # the frames arrive channels_last (HWC); weights in the same layout spare oneDNN a reorder
-        # per call: measured 3.3 -> 1.2 ms per acting step on one CPU thread
+        # per call (README, Performance)
         self.to(memory_format=torch.channels_last)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -448,33 +466,33 @@ class RSSM(nn.Module):
         mean, std = self.prior(deter)
         return deter, mean + std * (torch.randn_like(std) if noise is None else noise)
 
-    def obs_step(self, deter, embed_proj):
+    def posterior(self, deter, embed_proj):
         """q(s_t | h_t, e_t); embed_proj = post_embed(e_t), hoisted out of the time loop."""
         return self._gaussian(self.post_out(F.elu(self.post_deter(deter) + embed_proj)))
 
-    def observe_step(self, deter, stoch, action, embed_proj, noise=None):
+    def obs_step(self, deter, stoch, action, embed_proj, noise=None):
         """One filtering step: (h_{t-1}, s_{t-1}, a_{t-1}, post_embed(e_t)) -> h_t,
         s_t ~ q(s_t | h_t, e_t), and q's mean and std; noise as in img_step."""
         deter = self.deter_step(deter, stoch, action)
-        mean, std = self.obs_step(deter, embed_proj)
+        mean, std = self.posterior(deter, embed_proj)
         return deter, mean + std * (torch.randn_like(std) if noise is None else noise), mean, std
 
-    def observe(self, embed: torch.Tensor, action: torch.Tensor):
-        """embed [T, B, E], action [T, B, A] (action[t] led to o_t) -> posterior and prior stats.
-
-        Returns dict of [T, B, ...]: deter, stoch (posterior sample), post_mean/std,
-        prior_mean/std."""
+    def observe(self, embed: torch.Tensor, action: torch.Tensor) -> tuple[dict, dict]:
+        """embed [T, B, E], action [T, B, A] (action[t] led to o_t) -> (post, prior) as Dreamer's:
+        post {"mean", "std", "stoch" (its sample), "deter"} and prior {"mean", "std"}, each
+        [T, B, ...]."""
         T, B = embed.shape[:2]
         deter, stoch = self.initial(B, embed.device)  # sequences start from a zero state
         embed_proj = self.post_embed(embed)  # [T, B, hidden]
         deters, stochs, means, stds = [], [], [], []
         for t in range(T):
-            deter, stoch, mean, std = self.observe_step(deter, stoch, action[t], embed_proj[t])
+            deter, stoch, mean, std = self.obs_step(deter, stoch, action[t], embed_proj[t])
             deters.append(deter); stochs.append(stoch); means.append(mean); stds.append(std)
         deter = torch.stack(deters)  # [T, B, deter]
         prior_mean, prior_std = self.prior(deter)  # the prior needs no recurrence: one batched call
-        return {"deter": deter, "stoch": torch.stack(stochs), "post_mean": torch.stack(means),
-                "post_std": torch.stack(stds), "prior_mean": prior_mean, "prior_std": prior_std}
+        post = {"mean": torch.stack(means), "std": torch.stack(stds), "stoch": torch.stack(stochs),
+                "deter": deter}
+        return post, {"mean": prior_mean, "std": prior_std}
 
 
 class Compatibility(nn.Module):
@@ -498,12 +516,12 @@ class WorldModel(nn.Module):
     def __init__(self, cfg: Config, action_dim: int):
         super().__init__()
         self.encoder = Encoder(cfg.cnn_depth)
-        E, Fs = self.encoder.out_size, cfg.stoch_size + cfg.deter_size
+        E, Z = self.encoder.out_size, cfg.stoch_size + cfg.deter_size
         self.rssm = RSSM(action_dim, E, cfg.deter_size, cfg.stoch_size, cfg.hidden_size)
-        self.reward = mlp(Fs, cfg.reward_size, 2, 1)  # p(r_t | h_t, s_t) = N(mean, 1)
-        self.f1 = Compatibility(Fs, E, cfg.compat_size, cfg.compat_obs_size)  # θ1: SSCL
+        self.reward = mlp(Z, cfg.reward_size, 2, 1)  # p(r_t | h_t, s_t) = N(mean, 1)
+        self.f1 = Compatibility(Z, E, cfg.compat_size, cfg.compat_obs_size)  # θ1: SSCL
         # θ2: DSCL's own parameters (Sec. 3.1); CVRL has no DSCL
-        self.f2 = (Compatibility(Fs, E, cfg.compat_size, cfg.compat_obs_size)
+        self.f2 = (Compatibility(Z, E, cfg.compat_size, cfg.compat_obs_size)
                    if cfg.method == "c2rl" else None)
 
 
@@ -540,12 +558,11 @@ def world_model_loss(wm: WorldModel, obs, action, reward, bins, cfg: Config):
     assert obs.shape[:2] == (T, B) and obs.shape[-1] == 3 and obs.dtype == torch.uint8, obs.shape
     assert action.shape[:2] == (T, B) and bins.shape == (T, B), (action.shape, bins.shape)
     embed = wm.encoder(obs)  # [T, B, E]
-    post = wm.rssm.observe(embed, action)
+    post, prior = wm.rssm.observe(embed, action)
     feat = features(post["stoch"], post["deter"])  # [T, B, Z]
     reward_mean = to_float32(wm.reward(feat).squeeze(-1))  # [T, B]; the log-likelihood in float32
     loss_reward = 0.5 * ((reward_mean - reward) ** 2).mean() + 0.5 * math.log(2 * math.pi)
-    kl = kl_normal(post["post_mean"], post["post_std"],
-                   post["prior_mean"], post["prior_std"]).mean()
+    kl = kl_normal(post["mean"], post["std"], prior["mean"], prior["std"]).mean()
     loss_kl = kl.clamp(min=cfg.free_nats)  # free nats: no gradient below the floor
     metrics = {"loss_reward": loss_reward, "kl": kl, "loss_kl": loss_kl}
     if cfg.method == "cvrl":
@@ -695,8 +712,8 @@ class Agent(nn.Module):
         runs in fp32 under any --precision (the acting batch is too small to gain from bf16)."""
         deter, stoch, prev_action = state
         embed_proj = self.wm.rssm.post_embed(self.wm.encoder(obs))  # [N, hidden]
-        deter, stoch, _, _ = self.wm.rssm.observe_step(deter, stoch, prev_action, embed_proj,
-                                                       None if draws is None else draws["post"])
+        deter, stoch, _, _ = self.wm.rssm.obs_step(deter, stoch, prev_action, embed_proj,
+                                                   None if draws is None else draws["post"])
         feat = features(stoch, deter)  # [N, Z]
         action = self.actor.sample(feat) if explore else self.actor.mode(feat)  # [N, A]
         if self.cfg.plan_lr > 0:
@@ -859,11 +876,11 @@ class ReturnRange:
         return discretize_returns(torch.from_numpy(limited), self.low, self.high, n_bins).numpy()
 
 
-def sample_batch(replay: "Replay", returns: ReturnRange, cfg: Config, device) -> dict:
+def sample_batch(replay: "Replay", return_range: ReturnRange, cfg: Config, device) -> dict:
     """A [T, B] batch on device with the DSCL bins of its limited returns (Eq. 10)."""
     sample = replay.sample(cfg.batch_size, cfg.seq_len)
-    returns.update(sample["limited"])
-    sample["bins"] = returns.bins(sample.pop("limited"), cfg.return_bins)
+    return_range.update(sample["limited"])
+    sample["bins"] = return_range.bins(sample.pop("limited"), cfg.return_bins)
     return to_device(sample, device)
 
 
@@ -919,7 +936,6 @@ class DMCEnv:
 
     def render(self) -> np.ndarray:
         if self._camera is None:  # one Camera for the run: physics.render builds one per frame
-            # (measured 17.7 -> 15.3 ms per reacher frame, identical pixels)
             from dm_control.mujoco.engine import Camera
             self._camera = Camera(self.env.physics, self.size, self.size, camera_id=self.camera)
         frame = np.ascontiguousarray(self._camera.render())  # MuJoCo's frame is a flipped view
@@ -1080,14 +1096,14 @@ def action_stats(actions: np.ndarray) -> dict:
 
 # --- the training loop ----------------------------------------------------------------------------
 
-class Every:
-    """How many `every`-step intervals are due: 1 at the first call, then one per interval
-    passed."""
+class Intervals:
+    """A schedule of `every`-step intervals; due(step) says how many are due: 1 at the first call,
+    then one per interval passed since."""
 
     def __init__(self, every: int):
         self.every, self.last = every, None
 
-    def __call__(self, step: int) -> int:
+    def due(self, step: int) -> int:
         if self.last is None:
             self.last = step
             return 1
@@ -1097,8 +1113,10 @@ class Every:
 
 
 class Run:
-    """The state of a run: its environments, agent, optimizers, replay, generators, schedules and
-    counters; checkpoint_state / restore_checkpoint (appendix) save and restore all of it."""
+    """What is learned and what it is learned from: the environments, agent, optimizers, replay,
+    generators, R_min / R_max, the schedules and the loop's counters (env steps, episodes,
+    evaluations) — nothing about the run directory; checkpoint_state / restore_checkpoint
+    (appendix) save and restore all of it."""
 
     def __init__(self, cfg: Config, device, backgrounds: dict):
         self.cfg, self.device = cfg, device
@@ -1118,11 +1136,9 @@ class Run:
         self.opts = make_optimizers(self.agent, cfg)
         self.replay = Replay(np.random.default_rng(cfg.seed), cfg.return_window)
         self.explore_rng = np.random.default_rng(cfg.seed + 1)
-        self.returns = ReturnRange()
-        self.should_train, self.should_eval = Every(cfg.train_every), Every(cfg.eval_every)
-        self.counters = {"env_steps": 0, "episodes": 0, "evals": 0, "metrics_bytes": 0,
-                         "metrics_rows": 0, "metrics_last": "", "run_id": os.urandom(8).hex(),
-                         "wall_s": 0.0, "finished": False}
+        self.return_range = ReturnRange()
+        self.train_intervals, self.eval_intervals = Intervals(cfg.train_every), Intervals(cfg.eval_every)
+        self.counters = {"env_steps": 0, "episodes": 0, "evals": 0}
 
 
 def fork_rng(device: torch.device, enabled: bool = True):
@@ -1131,16 +1147,18 @@ def fork_rng(device: torch.device, enabled: bool = True):
     return torch.random.fork_rng(devices=[device] if device.type == "cuda" else [], enabled=enabled)
 
 
-def train_batch(agent: Agent, opts: dict, replay: Replay, returns: ReturnRange, cfg: Config,
+def train_batch(agent: Agent, opts: dict, replay: Replay, return_range: ReturnRange, cfg: Config,
                 device) -> dict:
     """One update: sample, update the world model, then the behaviour from its posterior states."""
-    metrics, post = update_world_model(agent, opts, sample_batch(replay, returns, cfg, device), cfg)
+    metrics, post = update_world_model(agent, opts, sample_batch(replay, return_range, cfg, device),
+                                       cfg)
     metrics.update(update_behaviour(agent, opts, post, cfg))
     return metrics
 
 
 class NonFiniteLoss(RuntimeError):
-    pass
+    """A loss became NaN or inf: the run stops (exit 3) at its last good checkpoint."""
+    code = 3
 
 
 def check_finite(stacked: torch.Tensor, names: list, env_steps: int):
@@ -1172,7 +1190,7 @@ def collect(run: Run, cfg: Config) -> dict:
 def train_phase(run: Run, cfg: Config, updates: int) -> dict:
     """`updates` updates (Eq. 9, then Eq. 13-14) -> their metrics averaged, as floats: one host
     sync per phase. A non-finite metric stops the run (NonFiniteLoss, naming the loss)."""
-    rows = [train_batch(run.agent, run.opts, run.replay, run.returns, cfg, run.device)
+    rows = [train_batch(run.agent, run.opts, run.replay, run.return_range, cfg, run.device)
             for _ in range(updates)]
     stacked = torch.stack([torch.stack(list(m.values())) for m in rows]).cpu()  # [updates, K]
     check_finite(stacked, list(rows[0]), run.counters["env_steps"])
@@ -1182,7 +1200,7 @@ def train_phase(run: Run, cfg: Config, updates: int) -> dict:
 def evaluate(run: Run, cfg: Config, lockstep: bool = True) -> dict:
     """cfg.eval_episodes episodes with the evaluation action tanh(μ) in each evaluation
     environment (held-out videos, then training videos), all of them side by side as one batch
-    (lockstep=False: one after another, the same episodes and noise) -> {"returns": {row name:
+    (lockstep=False: one after another, the same episodes and noise) -> {"mean_returns": {row name:
     mean return}, "episodes": {row name: [episodes]}}. The noise is drawn, held-out episodes first,
     from a fork of the run's torch generator: an evaluation never changes what training draws, and
     asking for the training videos leaves the held-out episodes as they were."""
@@ -1202,35 +1220,100 @@ def evaluate(run: Run, cfg: Config, lockstep: bool = True) -> dict:
                                       run.device)[0] for i, env in enumerate(players)]
     episodes = {name: played[i * cfg.eval_episodes:(i + 1) * cfg.eval_episodes]
                 for i, name in enumerate(run.eval_envs)}
-    returns = {name: float(np.mean([ep["reward"].sum() for ep in eps]))
-               for name, eps in episodes.items()}
-    return {"returns": returns, "episodes": episodes}
+    means = {name: float(np.mean([ep["reward"].sum() for ep in eps]))
+             for name, eps in episodes.items()}
+    return {"mean_returns": means, "episodes": episodes}
 
 
-def train(cfg: Config, quiet: bool = False, preset_note: str = "") -> dict:
-    """Train C2RL per cfg (resuming cfg.resume when set) -> summary (final eval return, env steps,
-    seconds, logdir). Dreamer's loop: prefill with random actions, then collect an episode ->
-    train every train_every env steps -> evaluate every eval_every env steps. `book` (appendix:
-    Bookkeeping) is told each phase's result — it writes the run directory, the logs and the
-    progress — and checkpoints at the loop's top, the one point where the run is consistent."""
-    run, book = open_run(cfg, quiet, preset_note)
-    cfg, counters = run.cfg, run.counters  # cfg with the precision open_run resolved
-    if counters["finished"]:
+def keep_freed_memory():
+    """Ask glibc to serve every allocation from the heap and never give it back to the kernel
+    (M_MMAP_MAX = 0, M_TRIM_THRESHOLD = -1): otherwise an update's multi-MB activations are fresh
+    pages that fault in again on every update (README, Performance). A no-op where libc has no
+    mallopt."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-4, 0)  # M_MMAP_MAX
+        libc.mallopt(-1, -1)  # M_TRIM_THRESHOLD: -1 disables trimming
+    except (OSError, AttributeError):
+        pass
+
+
+def cpu_cores() -> int:
+    """Cores this process may run on (a container's share, not the host's count)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def seed_everything(seed: int, deterministic: bool):
+    torch.manual_seed(seed)
+    np.random.seed(seed)  # only third-party code reads the global generator; ours take their own
+    if deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # before cuBLAS is first used
+        # warn_only: a CUDA kernel without a deterministic version warns instead of stopping the run
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.benchmark = False
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise BadInput("--device cuda asked for, but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def load_backgrounds(cfg: Config, quiet: bool = False) -> dict:
+    """{"train", "test"}: the natural background's video splits (None for the standard one)."""
+    if cfg.background != "natural":
+        return {"train": None, "test": None}
+    import natural_bg
+    try:
+        return {split: natural_bg.load_source(cfg.video_dir or None, cfg.image_size, split,
+                                              grayscale=cfg.bg_grayscale, quiet=quiet)
+                for split in ("train", "test")}
+    except natural_bg.VideoSourceError as e:
+        raise BadInput(str(e)) from None
+
+
+def make_run(cfg: Config, quiet: bool = False) -> Run:
+    """The run cfg asks for, before anything is learned: validated, on its device at the precision
+    that resolves to (run.cfg records it), seeded, on cfg.threads threads (0: one per core), with
+    its background videos."""
+    validate(cfg)
+    device = resolve_device(cfg.device)
+    cfg = dataclasses.replace(cfg, precision=resolve_precision(cfg.precision, device)[0])
+    keep_freed_memory()
+    torch.set_num_threads(cfg.threads or cpu_cores())
+    seed_everything(cfg.seed, cfg.deterministic)
+    return Run(cfg, device, load_backgrounds(cfg, quiet))
+
+
+def train(cfg: Config, where: RunDirFlags | None = None, quiet: bool = False,
+          preset_note: str = "") -> dict:
+    """Train C2RL per cfg in the run directory `where` names (resuming where.resume when set) ->
+    summary (final eval return, env steps, seconds, logdir). Dreamer's loop: prefill with random
+    actions, then collect an episode -> train every train_every env steps -> evaluate every
+    eval_every env steps. `book` (appendix: Bookkeeping) is told each phase's result — it writes
+    the run directory, the logs and the progress — and checkpoints at the loop's top, the one
+    point where the run is consistent."""
+    run = make_run(cfg, quiet)
+    book = open_book(cfg, run, where or RunDirFlags(), quiet, preset_note)
+    if book.done:  # resumed after it had finished: nothing to do, nothing changed
         return book.summary()
-    with interruptible(), book:  # signals, and the logs closed however the loop ends
+    cfg, counters = run.cfg, run.counters  # cfg with the precision make_run resolved
+    with book:  # the logs closed, and a stop told how to continue, however the loop ends
         while counters["env_steps"] < cfg.steps:
-            if run.should_eval(counters["env_steps"]):
+            if run.eval_intervals.due(counters["env_steps"]):
                 book.evaluated(evaluate(run, cfg))
                 book.checkpoint()
             book.collected(collect(run, cfg))
             if counters["env_steps"] >= cfg.prefill:
-                updates = run.should_train(counters["env_steps"]) * cfg.train_steps
+                updates = run.train_intervals.due(counters["env_steps"]) * cfg.train_steps
                 if updates:
                     book.trained(train_phase(run, cfg, updates), updates)
             book.checkpoint()
         book.evaluated(evaluate(run, cfg))
-        counters["finished"] = True
-        book.checkpoint()
+        book.finished()
     return book.summary()
 
 
@@ -1247,15 +1330,18 @@ def build_parser() -> argparse.ArgumentParser:
                     "are the paper's; --preset auto (the default) runs the paper preset on a CUDA "
                     "device and the cpu preset on a CPU; explicit flags win over any preset.",
         argument_default=argparse.SUPPRESS)
-    for f in dataclasses.fields(Config):
-        kind, help = TYPES[f.type], f.metadata["help"]
-        if f.metadata["choices"]:
-            help = f"{' | '.join(f.metadata['choices'])}: {help}"
-        if kind is bool:
-            parser.add_argument(flag(f.name), action=argparse.BooleanOptionalAction, help=help)
-        else:
-            parser.add_argument(flag(f.name), type=kind, help=f"{help} (paper: {f.default})",
-                                metavar=f.name.upper() if kind is not str else "NAME")
+    groups = ((Config, parser), (RunDirFlags, parser.add_argument_group("run directory")))
+    for fields, group in groups:
+        for f in dataclasses.fields(fields):
+            kind, help = TYPES[f.type], f.metadata["help"]
+            if f.metadata["choices"]:
+                help = f"{' | '.join(f.metadata['choices'])}: {help}"
+            if kind is bool:
+                group.add_argument(flag(f.name), action=argparse.BooleanOptionalAction, help=help)
+            else:
+                default = f" (paper: {f.default})" if fields is Config else ""
+                group.add_argument(flag(f.name), type=kind, help=help + default,
+                                   metavar=f.name.upper() if kind is not str else "NAME")
     return parser
 
 
@@ -1267,61 +1353,71 @@ def new_config(given: dict) -> Config:
     return Config(**{**presets(preset, given.get("task", Config.task)), **given, "preset": preset})
 
 
-def resumed_config(given: dict) -> Config:
-    """--resume RUN: the run's own config, which explicit flags may not contradict (but for
-    RESUMABLE_CHANGES, and --precision auto, which means what the run resolved it to)."""
-    if not given["resume"]:
-        raise ValueError("--resume needs a run directory")
-    ckpt = load_checkpoint(Path(given["resume"]))
-    saved = ckpt["config"]
-    if "logdir" in given and Path(given["logdir"]).resolve() != Path(given["resume"]).resolve():
-        raise ValueError(f"--resume {given['resume']} continues the run in its own directory; "
-                         f"drop --logdir {given['logdir']}")
-    given = {k: v for k, v in given.items() if not (k == "precision" and v == "auto")}
-    clash = [f"{flag(k)} {v} (the run has {saved.get(k)})" for k, v in given.items()
-             if k not in RESUMABLE_CHANGES + ("logdir",) and saved.get(k) != v]
-    if clash:
-        may = ", ".join(flag(k) for k in RESUMABLE_CHANGES[1:])
-        raise ValueError(f"--resume {given['resume']}: {', '.join(clash)}; only {may} may change")
-    done = ckpt["counters"].get("env_steps", 0)
-    if "steps" in given and isinstance(given["steps"], int) and given["steps"] < done:
-        raise ValueError(f"--resume {given['resume']}: --steps {given['steps']} is below the {done} "
-                         f"env steps the run has done; give --steps {done} or more")
-    return Config(**{**saved, **given, "logdir": given["resume"]})
-
-
 def parse_flags(argv=None) -> tuple[Parser, dict]:
     """argv -> (the parser, the flags given explicitly as {name: value})."""
     parser = build_parser()
     return parser, vars(parser.parse_args(argv))
 
 
-def parse_config(argv=None, flags: tuple | None = None) -> Config:
-    """argv (or parse_flags' result) -> validated Config (preset first, then explicit flags);
-    exits 2 on bad input."""
+RUN_DIR_FLAGS = tuple(f.name for f in dataclasses.fields(RunDirFlags))
+
+
+def parse_config(argv=None, flags: tuple | None = None) -> tuple[Config, RunDirFlags]:
+    """argv (or parse_flags' result) -> (validated Config: preset first, then explicit flags;
+    the run directory's flags); exits 2 on bad input."""
     parser, given = flags or parse_flags(argv)
+    where = {k: v for k, v in given.items() if k in RUN_DIR_FLAGS}
+    given = {k: v for k, v in given.items() if k not in RUN_DIR_FLAGS}
     try:
-        cfg = resumed_config(given) if "resume" in given else new_config(given)
+        cfg = (resumed_config(given, RunDirFlags(**where)) if "resume" in where else
+               new_config(given))
         validate(cfg)
-    except (ValueError, TypeError) as e:  # TypeError: a checkpoint's config with unknown fields
+    except (BadInput, TypeError) as e:  # TypeError: a checkpoint's config with unknown fields
         parser.error(str(e))
-    return cfg
+    return cfg, RunDirFlags(**where)
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM, named; a run stops at its last checkpoint and says how to continue it."""
+
+
+SIGNALS_RECEIVED = []  # names, in order: a write that failed because a signal stopped a child
+
+
+def _interrupt(signum, frame):
+    """The first SIGINT / SIGTERM raises Interrupted; a later one (a second Ctrl-C while the run
+    stops) is only noted, so the stop finishes closing its files and renderers."""
+    SIGNALS_RECEIVED.append(signal.Signals(signum).name)
+    if len(SIGNALS_RECEIVED) == 1:
+        raise Interrupted(SIGNALS_RECEIVED[0])
+
+
+@contextlib.contextmanager
+def interruptible():
+    """The one place signal handlers are installed: inside, SIGINT and SIGTERM raise Interrupted
+    (the first one); the handlers found are restored after."""
+    SIGNALS_RECEIVED.clear()
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def main(argv=None) -> int:
+    """The one way out: each stop is one line on stderr and its exit code (bad input and failed
+    writes 2, a non-finite loss 3, a signal 130)."""
     with interruptible():
         try:
             flags = parse_flags(argv)
-            cfg = parse_config(flags=flags)
-            auto = not cfg.resume and "preset" not in flags[1]
+            cfg, where = parse_config(flags=flags)
+            auto = not where.resume and "preset" not in flags[1]
             note = f" (auto: {auto_preset(cfg.device)[1]})" if auto else ""
-            summary = train(cfg, preset_note=note)
-        except ValueError as e:  # bad input, or a failed write: one line, the run's files intact
+            summary = train(cfg, where, preset_note=note)
+        except (BadInput, WriteFailed, NonFiniteLoss) as e:  # one line, the run's files intact
             print(f"c2rl: error: {e}", file=sys.stderr)
-            return 2
-        except NonFiniteLoss as e:
-            print(f"c2rl: error: {e}", file=sys.stderr)
-            return 3
+            return e.code
         except (MemoryError, RuntimeError) as e:  # an allocation too large for this machine: one line
             text = str(e).splitlines()[0] if str(e) else type(e).__name__
             if not isinstance(e, MemoryError) and "alloc" not in text.lower() and "out of memory" not in text:
@@ -1343,11 +1439,6 @@ def main(argv=None) -> int:
 
 
 # --- appendix: run directory, resume, and the loop's bookkeeping ----------------------------------
-
-# may differ from the checkpoint's config on --resume
-RESUMABLE_CHANGES = ("resume", "steps", "device", "threads", "allow_missing_episodes",
-                     "allow_short_metrics")
-
 
 def default_logdir(cfg: Config) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -1394,17 +1485,46 @@ def load_checkpoint(run_dir: Path, prefix: str = "--resume ") -> dict:
     if not path.exists():
         has_config = (Path(run_dir) / "config.json").exists()
         what = "no checkpoint" if has_config else "not a c2rl run directory"
-        raise ValueError(f"{where}: {what} (no {path})")
+        raise BadInput(f"{where}: {what} (no {path})")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
         ckpt["config"], ckpt["agent"], ckpt["counters"]
     except Exception as e:
-        raise ValueError(f"{where}: checkpoint {path} is unreadable ({type(e).__name__})") from None
-    unknown = sorted(set(ckpt["config"]) - {f.name for f in dataclasses.fields(Config)})
+        raise BadInput(f"{where}: checkpoint {path} is unreadable ({type(e).__name__})") from None
+    known = {f.name for f in dataclasses.fields(Config)}
+    unknown = sorted(set(ckpt["config"]) - known - set(RUN_DIR_FLAGS))
     if unknown:
-        raise ValueError(f"{where}: the checkpoint was written by another version of c2rl "
-                         f"(unknown settings: {', '.join(unknown)})")
-    return ckpt
+        raise BadInput(f"{where}: the checkpoint was written by another version of c2rl "
+                       f"(unknown settings: {', '.join(unknown)})")
+    ckpt["config"] = {k: v for k, v in ckpt["config"].items() if k in known}  # older ones held
+    return ckpt  # the run-directory flags too
+
+
+# may differ from the checkpoint's config on --resume
+RESUMABLE_CHANGES = ("steps", "device", "threads")
+
+
+def resumed_config(given: dict, where: RunDirFlags) -> Config:
+    """--resume RUN: the run's own config, which explicit flags may not contradict (but for
+    RESUMABLE_CHANGES, and --precision auto, which means what the run resolved it to)."""
+    if not where.resume:
+        raise BadInput("--resume needs a run directory")
+    ckpt = load_checkpoint(Path(where.resume))
+    saved = ckpt["config"]
+    if where.logdir and Path(where.logdir).resolve() != Path(where.resume).resolve():
+        raise BadInput(f"--resume {where.resume} continues the run in its own directory; "
+                       f"drop --logdir {where.logdir}")
+    given = {k: v for k, v in given.items() if not (k == "precision" and v == "auto")}
+    clash = [f"{flag(k)} {v} (the run has {saved.get(k)})" for k, v in given.items()
+             if k not in RESUMABLE_CHANGES and saved.get(k) != v]
+    if clash:
+        may = ", ".join(flag(k) for k in RESUMABLE_CHANGES)
+        raise BadInput(f"--resume {where.resume}: {', '.join(clash)}; only {may} may change")
+    done = ckpt["counters"].get("env_steps", 0)
+    if "steps" in given and isinstance(given["steps"], int) and given["steps"] < done:
+        raise BadInput(f"--resume {where.resume}: --steps {given['steps']} is below the {done} "
+                       f"env steps the run has done; give --steps {done} or more")
+    return Config(**{**saved, **given})
 
 
 def _named_envs(run: Run) -> dict:
@@ -1430,8 +1550,8 @@ def checkpoint_state(run: Run) -> dict:
             "optimizers": {k: o.state_dict() for k, o in run.opts.items()},
             "config": dataclasses.asdict(run.cfg), "action_dim": run.env.action_dim,
             "counters": dict(run.counters),
-            "schedule": [run.should_train.last, run.should_eval.last],
-            "return_range": [run.returns.low, run.returns.high],
+            "schedule": [run.train_intervals.last, run.eval_intervals.last],
+            "return_range": [run.return_range.low, run.return_range.high],
             "rng": {"torch": torch.get_rng_state(), "cuda": cuda, "task": tasks,
                     **{k: g.bit_generator.state for k, g in _generators(run).items()}}}
 
@@ -1440,9 +1560,9 @@ def restore_checkpoint(run: Run, ckpt: dict):
     run.agent.load_state_dict(ckpt["agent"])
     for k, o in run.opts.items():
         o.load_state_dict(ckpt["optimizers"][k])
-    run.counters = {**run.counters, **ckpt["counters"]}
-    run.should_train.last, run.should_eval.last = ckpt["schedule"]
-    run.returns.low, run.returns.high = ckpt["return_range"]
+    run.counters = {k: ckpt["counters"][k] for k in run.counters}
+    run.train_intervals.last, run.eval_intervals.last = ckpt["schedule"]
+    run.return_range.low, run.return_range.high = ckpt["return_range"]
     rng = ckpt["rng"]
     torch.set_rng_state(rng["torch"])
     if run.device.type == "cuda" and rng["cuda"]:
@@ -1500,17 +1620,22 @@ class RunDir:
     written after it are set aside on resume. Everything a start or a resume needs is checked
     before anything in the directory changes."""
 
-    def __init__(self, cfg: Config):
-        """The checks that need no lock and write nothing; acquire() takes the lock."""
-        self.path = Path(cfg.resume or cfg.logdir or default_logdir(cfg))
+    def __init__(self, cfg: Config, where: RunDirFlags):
+        """The checks that need no lock and write nothing; acquire() takes the lock. `record` is
+        what the checkpoint keeps for the directory beside the run's counters: the run's id, the
+        bytes, rows and last row of metrics.jsonl it covers, the wall time, whether it finished."""
+        self.path = Path(where.resume or where.logdir or default_logdir(cfg))
         self.episodes, self.metrics = self.path / "episodes", self.path / "metrics.jsonl"
-        self.resume, self.lock = bool(cfg.resume), None
+        self.resume, self.where, self.lock = bool(where.resume), where, None
+        self.record = {"run_id": os.urandom(8).hex(), "metrics_bytes": 0, "metrics_rows": 0,
+                       "metrics_last": "", "wall_s": 0.0, "finished": False}
         if self.path.is_dir() and (pid := lock_holder(self.path)) is not None:
             raise self._in_use(pid)
-        self.ckpt = load_checkpoint(self.path) if cfg.resume else None
-        if self.ckpt is not None:
+        self.ckpt = None
+        if self.resume:
+            self._read_checkpoint()
             self.check_identity()
-        if not cfg.resume:
+        if not self.resume:
             self._refuse_files()  # before the lock file exists: a foreign directory stays as it was
 
     def acquire(self):
@@ -1519,21 +1644,25 @@ class RunDir:
         self._lock()
         try:
             if self.resume:
-                self.ckpt = load_checkpoint(self.path)
+                self._read_checkpoint()
             else:
                 self._refuse_files()
         except ValueError:
             self.release()
             raise
 
+    def _read_checkpoint(self):
+        self.ckpt = load_checkpoint(self.path)
+        self.record.update({k: v for k, v in self.ckpt["counters"].items() if k in self.record})
+
     def _refuse_files(self):
         if self.path.exists() and not self.path.is_dir():
-            raise ValueError(f"--logdir {self.path} is a file, not a directory; choose a directory")
+            raise BadInput(f"--logdir {self.path} is a file, not a directory; choose a directory")
         if _holds_files(self.path):
             if (self.path / "checkpoints" / "latest.pt").exists():
-                raise ValueError(f"--logdir {self.path} already holds a run; continue it with "
+                raise BadInput(f"--logdir {self.path} already holds a run; continue it with "
                                  f"--resume {self.path}, or choose a new directory")
-            raise ValueError(f"--logdir {self.path} is not empty; choose a new directory")
+            raise BadInput(f"--logdir {self.path} is not empty; choose a new directory")
 
     def _lock(self):
         try:
@@ -1543,7 +1672,7 @@ class RunDir:
         try:
             self.path.mkdir(parents=True, exist_ok=True)
             if (self.path / LOCK).is_symlink():  # the lock is the run's own file, never a link's target
-                raise ValueError(f"{self.path / LOCK} is a symbolic link, not the run's lock file; "
+                raise BadInput(f"{self.path / LOCK} is a symbolic link, not the run's lock file; "
                                  f"remove it and start again")
             fd = os.open(self.path / LOCK, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0),
                          0o644)
@@ -1551,7 +1680,7 @@ class RunDir:
         except OSError as e:
             why = e.strerror or type(e).__name__
             where = self.path / LOCK if self.path.is_dir() else self.path
-            raise ValueError(f"{'--resume' if self.resume else '--logdir'} {self.path} is not "
+            raise WriteFailed(f"{'--resume' if self.resume else '--logdir'} {self.path} is not "
                              f"writable: cannot write {where} ({why})") from None
         try:
             fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -1565,8 +1694,8 @@ class RunDir:
         self.lock.write(str(os.getpid()))
         self.lock.flush()
 
-    def _in_use(self, pid) -> ValueError:
-        return ValueError(f"{self.path} is in use by another c2rl process (PID {pid}); one process "
+    def _in_use(self, pid) -> BadInput:
+        return BadInput(f"{self.path} is in use by another c2rl process (PID {pid}); one process "
                           f"writes a run directory at a time")
 
     def release(self):
@@ -1587,7 +1716,7 @@ class RunDir:
         except OSError as e:
             (self.path / "episodes" / ".write_test").unlink(missing_ok=True)
             why = (e.strerror or type(e).__name__) + (f": {e.filename}" if e.filename else "")
-            raise ValueError(f"--logdir {self.path} is not writable ({why})") from None
+            raise WriteFailed(f"--logdir {self.path} is not writable ({why})") from None
 
     IDENTITY = ("task", "seed", "method", "background", "beta")
 
@@ -1598,11 +1727,11 @@ class RunDir:
         ckpt, where = self.ckpt, f"--resume {self.path}"
         for name in ("config.json", "run.json", "run.json.tmp", "config.json.tmp", "metrics.jsonl"):
             if (self.path / name).is_dir():  # each is written as a file on resume: found now, not after
-                raise ValueError(f"{where}: {self.path / name} is a directory, not a file; move it "
+                raise BadInput(f"{where}: {self.path / name} is a directory, not a file; move it "
                                  f"aside to resume")
         for name in ("episodes", "checkpoints", "videos"):
             if (self.path / name).exists() and not (self.path / name).is_dir():
-                raise ValueError(f"{where} is not writable: {self.path / name} is a file, not a "
+                raise BadInput(f"{where} is not writable: {self.path / name} is a file, not a "
                                  f"directory; move it aside to resume")
         recorded, path = None, self.path / "run.json"
         if path.exists() or path.is_symlink():  # it is rewritten on resume: its shape is checked now
@@ -1613,11 +1742,11 @@ class RunDir:
                 recorded = record.get("run_id")
             except (OSError, ValueError) as e:
                 why = e.strerror if isinstance(e, OSError) and e.strerror else str(e).splitlines()[0][:80]
-                raise ValueError(f"{where}: {path} is unreadable ({why}); move it aside to resume "
+                raise BadInput(f"{where}: {path} is unreadable ({why}); move it aside to resume "
                                  f"(it is rewritten with this start)") from None
         own = ckpt["counters"].get("run_id")
         if recorded and own and recorded != own:
-            raise ValueError(f"{where}: checkpoints/latest.pt belongs to another run (run id {own}, "
+            raise BadInput(f"{where}: checkpoints/latest.pt belongs to another run (run id {own}, "
                              f"this directory's run.json says {recorded}); nothing was changed")
         try:
             config = json.loads((self.path / "config.json").read_text())
@@ -1627,19 +1756,20 @@ class RunDir:
         clash = [f"{k} {ckpt['config'].get(k)!r} (config.json: {config[k]!r})" for k in self.IDENTITY
                  if k in config and config[k] != ckpt["config"].get(k)]
         if clash:
-            raise ValueError(f"{where}: checkpoints/latest.pt is another run's: {', '.join(clash)}; "
+            raise BadInput(f"{where}: checkpoints/latest.pt is another run's: {', '.join(clash)}; "
                              f"nothing was changed")
 
-    def check_metrics(self, counters: dict, allow_short: bool):
-        """metrics.jsonl must hold at least the bytes its checkpoint covers; allow_short goes on
-        from a shorter file: the checkpoint then covers its whole rows, and set_aside_after moves
-        a partial last row out."""
+    def check_metrics(self):
+        """metrics.jsonl must hold at least the bytes its checkpoint covers; --allow-short-metrics
+        goes on from a shorter file: the checkpoint then covers its whole rows, and
+        set_aside_after moves a partial last row out."""
+        counters = self.record
         size = self.metrics.stat().st_size if self.metrics.exists() else 0
         if size >= counters["metrics_bytes"]:
             self.check_covered_rows(counters)
             return
-        if not allow_short:
-            raise ValueError(f"--resume {self.path}: metrics.jsonl has {size} bytes, fewer than "
+        if not self.where.allow_short_metrics:
+            raise BadInput(f"--resume {self.path}: metrics.jsonl has {size} bytes, fewer than "
                              f"the {counters['metrics_bytes']} its checkpoint covers (rows were "
                              f"lost); --allow-short-metrics continues from the rows that are left")
         data = self.metrics.read_bytes() if size else b""
@@ -1660,15 +1790,15 @@ class RunDir:
                f"row {rows} differs from the one the checkpoint covers"
                if counters.get("metrics_last") and last != counters["metrics_last"] else "")
         if why:
-            raise ValueError(f"--resume {self.path}: metrics.jsonl is not what its checkpoint "
+            raise BadInput(f"--resume {self.path}: metrics.jsonl is not what its checkpoint "
                              f"covers ({why}; edited by hand, or the checkpoint is another run's); "
                              f"nothing was changed")
 
-    def set_aside_after(self, counters: dict):
-        """Rows and episodes written after the checkpoint go to *.after_checkpoint, out of the run.
-        The rows are copied (flushed and fsynced) before metrics.jsonl is cut, so no stop and no
-        full disk can lose them."""
-        size = counters["metrics_bytes"]
+    def set_aside_after(self, episodes: int):
+        """Rows and episodes (from index `episodes` on) written after the checkpoint go to
+        *.after_checkpoint, out of the run. The rows are copied (flushed and fsynced) before
+        metrics.jsonl is cut, so no stop and no full disk can lose them."""
+        size = self.record["metrics_bytes"]
         if self.metrics.exists() and self.metrics.stat().st_size > size:
             with open(self.metrics, "rb") as f:
                 f.seek(size)
@@ -1680,12 +1810,12 @@ class RunDir:
                     os.fsync(f.fileno())
             except OSError as e:
                 why = e.strerror or type(e).__name__
-                raise ValueError(f"--resume {self.path}: cannot set aside the rows written after "
+                raise WriteFailed(f"--resume {self.path}: cannot set aside the rows written after "
                                  f"the checkpoint ({why}); nothing was changed") from None
             with open(self.metrics, "r+b") as f:
                 f.truncate(size)
         for index, path in episode_files(self.episodes):
-            if index >= counters["episodes"]:
+            if index >= episodes:
                 aside = self.episodes / "after_checkpoint"
                 aside.mkdir(exist_ok=True)
                 target, k = aside / path.name, 1
@@ -1693,9 +1823,9 @@ class RunDir:
                     target, k = aside / f"{path.stem}.{k}{path.suffix}", k + 1
                 os.replace(path, target)
 
-    def stored_episodes(self, count: int, allow_missing: bool) -> list[dict]:
+    def stored_episodes(self, count: int) -> list[dict]:
         """The episodes 0..count-1 the checkpoint's replay held, all read before anything is
-        changed; allow_missing goes on without the missing and the unreadable ones."""
+        changed; --allow-missing-episodes goes on without the missing and the unreadable ones."""
         files = dict(episode_files(self.episodes))
         episodes, missing, unreadable = [], [i for i in range(count) if i not in files], []
         for index in range(count):
@@ -1705,27 +1835,28 @@ class RunDir:
                         episodes.append({k: ep[k] for k in ("obs", "action", "reward")})
                 except Exception as e:
                     unreadable.append(f"{files[index].name} ({type(e).__name__})")
-        if (missing or unreadable) and not allow_missing:
+        if (missing or unreadable) and not self.where.allow_missing_episodes:
             what = [f"{len(missing)} of the checkpoint's {count} episodes are missing from "
                     f"{self.episodes} (first: {missing[0]:06d})"] if missing else []
             if unreadable:
                 more = f" (and {len(unreadable) - 1} more)" if len(unreadable) > 1 else ""
                 what.append(f"episode {unreadable[0]} is unreadable{more}")
-            raise ValueError(f"--resume {self.path}: {'; '.join(what)}; --allow-missing-episodes "
+            raise BadInput(f"--resume {self.path}: {'; '.join(what)}; --allow-missing-episodes "
                              f"continues with a smaller replay")
         return episodes
 
     def checkpoint(self, run: Run, log: "Logger | None", wall_s: float):
+        """checkpoints/latest.pt: the run's state, its counters beside this directory's record."""
         data = self.metrics.read_bytes() if self.metrics.exists() else b""
-        run.counters["metrics_bytes"] = len(data)
-        run.counters["metrics_rows"], run.counters["metrics_last"] = rows_and_last(data)
-        run.counters["wall_s"] = wall_s
+        self.record["metrics_bytes"], self.record["wall_s"] = len(data), wall_s
+        self.record["metrics_rows"], self.record["metrics_last"] = rows_and_last(data)
+        state = checkpoint_state(run)
+        state["counters"] = {**state["counters"], **self.record}
         try:  # the previous checkpoint stays whole until the new one has been written in full
-            atomic_write(self.path / "checkpoints" / "latest.pt",
-                         lambda p: torch.save(checkpoint_state(run), p))
+            atomic_write(self.path / "checkpoints" / "latest.pt", lambda p: torch.save(state, p))
         except (OSError, RuntimeError) as e:
             why = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise ValueError(f"cannot write a checkpoint to {self.path / 'checkpoints'} ({why}); "
+            raise WriteFailed(f"cannot write a checkpoint to {self.path / 'checkpoints'} ({why}); "
                              f"the last one is intact: continue with --resume {self.path}"
                              ) from None
         if log is not None:
@@ -1788,64 +1919,54 @@ def record_provenance(path: Path, env_steps: int, run_info: dict, run_id: str = 
     atomic_write(path, lambda tmp: tmp.write_text(json.dumps(record, indent=1)))
 
 
-def open_run(cfg: Config, quiet: bool, preset_note: str = "") -> tuple[Run, "Bookkeeping"]:
-    """Everything before the loop: checks, the run directory's lock, the environments, the agent,
-    the measured costs, and a restored checkpoint when resuming -> (run, its Bookkeeping); run.cfg
-    holds the resolved precision. A resumed run that had already finished keeps
-    counters["finished"] set and nothing in its directory changes."""
-    validate(cfg)
-    device = resolve_device(cfg.device)
-    precision, why_precision = resolve_precision(cfg.precision, device)
-    cfg = dataclasses.replace(cfg, precision=precision)  # config.json records what ran
-    rundir = RunDir(cfg)  # before anything is written: a bad directory leaves everything as it was
+def open_book(asked: Config, run: Run, where: RunDirFlags, quiet: bool,
+              preset_note: str = "") -> "Bookkeeping":
+    """The run directory of `run` before its loop: checked (nothing written yet), its costs
+    measured, locked, then restored from its checkpoint on --resume (or given its first one), and
+    config.json and run.json written -> the Bookkeeping the loop reports to. A resumed run that
+    had already finished comes back with book.done set and its directory unchanged. `asked` is the
+    config train was given (its --precision, before make_run resolved it)."""
+    cfg, device = run.cfg, run.device
+    rundir = RunDir(cfg, where)  # before anything is written: a bad directory leaves everything as it was
     try:  # the lock is released however this ends (acquire() takes it below)
-        keep_freed_memory()
-        torch.set_num_threads(cfg.threads or cpu_cores())
-        seed_everything(cfg.seed, cfg.deterministic)
-        backgrounds = {"train": None, "test": None}
-        if cfg.background == "natural":  # before anything is written: bad videos leave no run
-            import natural_bg
-            backgrounds = {split: natural_bg.load_source(cfg.video_dir or None, cfg.image_size,
-                                                         split, grayscale=cfg.bg_grayscale,
-                                                         quiet=quiet)
-                           for split in ("train", "test")}
-        run = Run(cfg, device, backgrounds)
         warning = "" if quiet or device.type != "cpu" else threads_warning(torch.get_num_threads())
         update_s, step_s = measure_costs(run, cfg, device)
         rundir.acquire()  # the first write: the lock file
+        book = Bookkeeping(run, rundir, quiet)
         if rundir.ckpt is not None:
             try:
                 restore_checkpoint(run, rundir.ckpt)
             except (RuntimeError, KeyError, ValueError) as e:
-                raise ValueError(f"--resume {rundir.path}: the checkpoint does not fit this "
-                                 f"version's model ({str(e).splitlines()[0][:120]})") from None
-            if run.counters["finished"] and run.counters["env_steps"] >= cfg.steps:
+                raise BadInput(f"--resume {rundir.path}: the checkpoint does not fit this "
+                               f"version's model ({str(e).splitlines()[0][:120]})") from None
+            if rundir.record["finished"] and run.counters["env_steps"] >= cfg.steps:
                 rundir.release()
-                return run, Bookkeeping(run, rundir, quiet)  # nothing to do, nothing changed
-            rundir.check_metrics(run.counters, cfg.allow_short_metrics)
-            stored = rundir.stored_episodes(run.counters["episodes"], cfg.allow_missing_episodes)
+                book.done = True
+                return book  # nothing to do, nothing changed
+            rundir.check_metrics()
+            stored = rundir.stored_episodes(run.counters["episodes"])
             rundir.prepare()
-            rundir.set_aside_after(run.counters)  # only now, with everything the resume needs
+            rundir.set_aside_after(run.counters["episodes"])  # only now, with all the resume needs
             for ep in stored:
                 run.replay.add(ep)
-            run.counters["finished"] = False
+            rundir.record["finished"] = False
         else:
             rundir.prepare()
             rundir.checkpoint(run, None, 0.0)  # from the first moment on, the directory resumes
         try:
             (rundir.path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
             record_provenance(rundir.path / "run.json", run.counters["env_steps"],
-                              provenance(device, precision), run.counters["run_id"])
+                              provenance(device, cfg.precision), rundir.record["run_id"])
         except OSError as e:
-            raise ValueError(f"cannot write to {rundir.path} ({e.strerror or type(e).__name__}); "
-                             f"continue with --resume {rundir.path}") from None
-        book = Bookkeeping(run, rundir, quiet)
-        book.start(update_s, step_s, f"preset {cfg.preset}{preset_note} | precision {precision} "
-                                     f"({why_precision})", warning)
+            raise WriteFailed(f"cannot write to {rundir.path} ({e.strerror or type(e).__name__}); "
+                              f"continue with --resume {rundir.path}") from None
+        why_precision = resolve_precision(asked.precision, device)[1]
+        book.start(update_s, step_s, f"preset {cfg.preset}{preset_note} | precision "
+                                     f"{cfg.precision} ({why_precision})", warning)
     except BaseException:
         rundir.release()
         raise
-    return run, book
+    return book
 
 
 class Bookkeeping:
@@ -1857,7 +1978,7 @@ class Bookkeeping:
 
     def __init__(self, run: Run, rundir: RunDir, quiet: bool):
         self.run, self.rundir, self.quiet = run, rundir, quiet
-        self.resumed = rundir.ckpt is not None
+        self.resumed, self.done = rundir.ckpt is not None, False
         self.eval_return, self.progress, self.log = float("nan"), None, None
 
     def start(self, update_s: float, step_s: float, what_ran: str, warning: str = ""):
@@ -1873,7 +1994,7 @@ class Bookkeeping:
         self.progress = Progress(cfg, counters["env_steps"], update_s, step_s, self.quiet)
 
     def __enter__(self):
-        self.wall0, self.t0 = self.run.counters["wall_s"], time.perf_counter()
+        self.wall0, self.t0 = self.rundir.record["wall_s"], time.perf_counter()
         self.done0, self.mark = self.run.counters["env_steps"], self.t0
         return self
 
@@ -1883,11 +2004,11 @@ class Bookkeeping:
         self.rundir.release()
         where = (f"at env step {self.run.counters['env_steps']}; continue with --resume "
                  f"{self.rundir.path}")
-        if isinstance(error, Interrupted):
+        if isinstance(error, KeyboardInterrupt):  # Interrupted, or Ctrl-C without main's handlers
             # no checkpoint of a half-done phase: the last one is consistent, a resume redoes it
-            raise Interrupted(f"{error} {where} (from its last checkpoint)") from None
+            raise Interrupted(f"{error or 'SIGINT'} {where} (from its last checkpoint)") from None
         if isinstance(error, OSError):  # a full disk, a vanished directory: the checkpoint survives
-            raise ValueError(f"cannot write to {self.rundir.path} "
+            raise WriteFailed(f"cannot write to {self.rundir.path} "
                              f"({error.strerror or type(error).__name__}) {where}") from None
         return False
 
@@ -1908,8 +2029,8 @@ class Bookkeeping:
             write_video(self.rundir.path / "videos" / f"eval_{counters['env_steps']:08d}.mp4",
                         result["episodes"]["eval_return"][0]["obs"])
         counters["evals"] += 1
-        self.eval_return = result["returns"]["eval_return"]
-        self.log.write({"env_steps": counters["env_steps"], **result["returns"],
+        self.eval_return = result["mean_returns"]["eval_return"]
+        self.log.write({"env_steps": counters["env_steps"], **result["mean_returns"],
                         "eval_s": seconds, "wall_s": self.wall()}, self.progress.write)
         self._elapsed()
 
@@ -1927,12 +2048,12 @@ class Bookkeeping:
         self._elapsed()
 
     def trained(self, row: dict, updates: int):
-        counters, returns = self.run.counters, self.run.returns
+        counters, return_range = self.run.counters, self.run.return_range
         seconds = self._elapsed()
         self.progress.measured(update_s=seconds / updates)
         fps = (counters["env_steps"] - self.done0) / (time.perf_counter() - self.t0)
-        self.log.write({"env_steps": counters["env_steps"], **row, "r_min": returns.low,
-                        "r_max": returns.high, "fps": fps, "updates": updates,
+        self.log.write({"env_steps": counters["env_steps"], **row, "r_min": return_range.low,
+                        "r_max": return_range.high, "fps": fps, "updates": updates,
                         "train_s": seconds})
         self._elapsed()
 
@@ -1940,49 +2061,17 @@ class Bookkeeping:
         self.rundir.checkpoint(self.run, self.log, self.wall())
         self._elapsed()
 
+    def finished(self):
+        self.rundir.record["finished"] = True
+        self.checkpoint()
+
     def summary(self) -> dict:
         counters, path = self.run.counters, str(self.rundir.path)
-        if self.log is None:  # a finished run, resumed: nothing ran
+        if self.done:  # a finished run, resumed: nothing ran
             return {"eval_return": float("nan"), "env_steps": counters["env_steps"], "logdir": path,
                     "seconds": 0.0, "already_finished": True}
         return {"eval_return": self.eval_return, "env_steps": counters["env_steps"], "logdir": path,
                 "seconds": time.perf_counter() - self.t0, "wall_s": self.wall()}
-
-
-# --- appendix: signals ----------------------------------------------------------------------------
-
-class Interrupted(Exception):
-    pass
-
-
-SIGNALS_RECEIVED = []  # names, in order: a write that failed because a signal stopped a child
-
-
-def _interrupt(signum, frame):
-    """The first SIGINT / SIGTERM raises Interrupted; a later one (a second Ctrl-C while the run
-    stops) is only noted, so the stop finishes closing its files and renderers."""
-    SIGNALS_RECEIVED.append(signal.Signals(signum).name)
-    if len(SIGNALS_RECEIVED) == 1:
-        raise Interrupted(SIGNALS_RECEIVED[0])
-
-
-_HANDLING = []  # the handlers interruptible() found, while one is active
-
-
-@contextlib.contextmanager
-def interruptible():
-    """The one place signals are handled: inside, SIGINT and SIGTERM raise Interrupted (once); the
-    handlers found are restored after. A nested use is part of the outer one."""
-    if _HANDLING:
-        yield
-        return
-    SIGNALS_RECEIVED.clear()
-    _HANDLING.append({sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)})
-    try:
-        yield
-    finally:
-        for sig, handler in _HANDLING.pop().items():
-            signal.signal(sig, handler)
 
 
 # --- appendix: logging, progress, ETA and the measured costs it comes from -----------------------
@@ -2149,29 +2238,7 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-# --- appendix: memory, threads, seeds, devices ----------------------------------------------------
-
-def keep_freed_memory():
-    """Ask glibc to serve every allocation from the heap and never give it back to the kernel
-    (M_MMAP_MAX = 0, M_TRIM_THRESHOLD = -1). Otherwise the multi-MB activations of an update are
-    fresh pages that fault in again on every update: with trimming at 1 GiB a paper-size update
-    still faulted 0.1-1 GB in on most updates; with none, the heap stops growing after ~7 updates
-    and an update faults nothing (world model 1.9 -> 1.5 s on 2 CPU cores), at the same ~3.4 GiB
-    peak RSS.
-    A no-op where libc has no mallopt."""
-    try:
-        import ctypes
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-4, 0)  # M_MMAP_MAX
-        libc.mallopt(-1, -1)  # M_TRIM_THRESHOLD: -1 disables trimming
-    except (OSError, AttributeError):
-        pass
-
-
-def cpu_cores() -> int:
-    """Cores this process may run on (a container's share, not the host's count)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
+# --- appendix: a shared machine --------------------------------------------------------------------
 
 def busy_cores(sample_s: float = 0.3) -> float | None:
     """Cores kept busy by other processes: the machine's non-idle share of CPU time over
@@ -2204,22 +2271,6 @@ def threads_warning(threads: int) -> str:
             f"slow")
 
 
-def seed_everything(seed: int, deterministic: bool):
-    torch.manual_seed(seed)
-    np.random.seed(seed)  # only third-party code reads the global generator; ours take their own
-    if deterministic:
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # before cuBLAS is first used
-        # warn_only: a CUDA kernel without a deterministic version warns instead of stopping the run
-        torch.use_deterministic_algorithms(True, warn_only=True)
-        torch.backends.cudnn.benchmark = False
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda asked for, but torch sees no CUDA device")
-    return torch.device(name)
 
 
 if __name__ == "__main__":

@@ -264,8 +264,8 @@ def encode_episodes(agent, cfg, episodes: list[dict], r_low: float, r_high: floa
     with torch.no_grad():
         for i, ep in enumerate(episodes):
             obs = torch.from_numpy(ep["obs"])[:, None]  # [L, 1, H, W, 3]
-            post = agent.wm.rssm.observe(agent.wm.encoder(obs), torch.from_numpy(ep["action"])[:, None])
-            feats.append(torch.cat([post["post_mean"], post["deter"]], -1)[:, 0])  # [L, F]
+            post, _ = agent.wm.rssm.observe(agent.wm.encoder(obs), torch.from_numpy(ep["action"])[:, None])
+            feats.append(torch.cat([post["mean"], post["deter"]], -1)[:, 0])  # [L, F]
             limited = c2rl.limited_returns(torch.from_numpy(ep["reward"]), cfg.return_window)
             bins.append(c2rl.discretize_returns(limited, r_low, r_high, cfg.return_bins))
             ids.append(torch.full((len(limited),), i))
@@ -322,11 +322,11 @@ def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, see
             raise ValueError(f"{run_dir}: episode {path.name} is unreadable ({type(e).__name__})") from None
     low, high = ckpt["return_range"]
     if not np.isfinite(low):  # never trained: the range of the stored episodes
-        replay, returns = c2rl.Replay(np.random.default_rng(seed), cfg.return_window), c2rl.ReturnRange()
+        replay, return_range = c2rl.Replay(np.random.default_rng(seed), cfg.return_window), c2rl.ReturnRange()
         for ep in episodes:
             replay.add(ep)
-            returns.update(replay.episodes[-1]["limited"])
-        low, high = returns.low, returns.high
+            return_range.update(replay.episodes[-1]["limited"])
+        low, high = return_range.low, return_range.high
     z, bins, ids = encode_episodes(agent, cfg, episodes, low, high)
     sims = pair_similarities(z, bins, ids, np.random.default_rng(seed))
     result = {"run": str(run_dir), "episodes": len(episodes), "bins": int(len(np.unique(bins))),
@@ -380,16 +380,16 @@ def similarity_experiment(task: str, episodes: int, updates: int, seed: int, pre
         c2rl.seed_everything(seed, False)
         agent = c2rl.Agent(cfg, env.action_dim)
         opts = c2rl.make_optimizers(agent, cfg)
-        replay, returns = c2rl.Replay(np.random.default_rng(seed), cfg.return_window), c2rl.ReturnRange()
+        replay, return_range = c2rl.Replay(np.random.default_rng(seed), cfg.return_window), c2rl.ReturnRange()
         for ep in data:
             replay.add(ep)
         for k in range(updates):
-            metrics, _ = c2rl.update_world_model(agent, opts, c2rl.sample_batch(replay, returns, cfg,
+            metrics, _ = c2rl.update_world_model(agent, opts, c2rl.sample_batch(replay, return_range, cfg,
                                                                                 torch.device("cpu")), cfg)
         if not quiet:
             print(f"similarity: {method}: {updates} world-model updates, last loss "
                   f"{metrics['loss_model'].item():.3f}", flush=True)
-        z, bins, ids = encode_episodes(agent.eval(), cfg, data, returns.low, returns.high)
+        z, bins, ids = encode_episodes(agent.eval(), cfg, data, return_range.low, return_range.high)
         sims_by_method[method] = pair_similarities(z, bins, ids, np.random.default_rng(seed))
         results[method] = summarize(sims_by_method[method])
     if out is not None:
@@ -501,7 +501,7 @@ def check_grid(tasks, methods, betas, seeds, passthrough: list[str]):
         raise ValueError(f"{owned[0]} is set by the sweep (one directory per run under its --logdir)")
     for spec in grid(tasks, methods, betas, seeds):
         try:
-            c2rl.validate(c2rl.new_config(vars(parser.parse_args([*spec["args"], *passthrough]))))
+            c2rl.parse_config(flags=(parser, vars(parser.parse_args([*spec["args"], *passthrough]))))
         except ValueError as e:
             raise ValueError(f"run {spec['name']}: {e}") from None
 

@@ -21,6 +21,7 @@ import importlib.util
 import logging
 import pickle
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -226,6 +227,13 @@ def preview(task: str, out: str, video_dir: str | None, steps: int, seed: int, s
         raise ValueError(f"--steps must be >= 1, got {steps}")
     if not Path(out).resolve().parent.is_dir():
         raise ValueError(f"--out {out}: the directory {Path(out).resolve().parent} does not exist")
+    if Path(out).is_dir():
+        raise ValueError(f"--out {out} is a directory, not a file; give a file name")
+    try:  # proved writable before any frame is rendered
+        with tempfile.NamedTemporaryFile(dir=Path(out).resolve().parent, suffix=".probe"):
+            pass
+    except OSError as e:
+        raise ValueError(f"--out {out} cannot be written ({e.strerror or type(e).__name__})") from None
     parts = [(d, t) for d, t in suite.ALL_TASKS if f"{d}_{t}" == task]
     if not parts:
         raise ValueError(f"unknown task {task!r} (dm_control suite tasks are domain_task, e.g. walker_walk)")

@@ -89,8 +89,14 @@ def config(preset: str = "tiny", task: str = "reacher_easy", **kw) -> c2rl.Confi
 
 
 def tiny_cfg(tmp_path, **kw) -> c2rl.Config:
-    """A tiny run in tmp_path/run on two threads."""
-    return config("tiny", **{"logdir": str(tmp_path / "run"), "threads": 2, **kw})
+    """A tiny run on two threads (train() writes it to tmp_path/run)."""
+    return config("tiny", **{"threads": 2, **kw})
+
+
+def train(cfg: c2rl.Config, logdir, resume: bool = False, **flags) -> dict:
+    """c2rl.train, quietly, of cfg in the run directory logdir (resume: continue the run there)."""
+    where = c2rl.RunDirFlags(**{"resume" if resume else "logdir": str(logdir), **flags})
+    return c2rl.train(cfg, where, quiet=True)
 
 
 def read_metrics(logdir) -> list[dict]:
@@ -221,21 +227,21 @@ def start_states(cfg, T=2, B=3, seed=1):
 # --- config ---------------------------------------------------------------------------------------
 
 def test_presets_override_and_explicit_flags_win():
-    cfg = c2rl.parse_config(["--preset", "tiny", "--batch-size", "5"])
+    cfg = c2rl.parse_config(["--preset", "tiny", "--batch-size", "5"])[0]
     assert cfg.batch_size == 5 and cfg.seq_len == c2rl.presets("tiny", "reacher_easy")["seq_len"]
-    assert c2rl.parse_config(["--preset", "paper"]).batch_size == 50
-    assert c2rl.parse_config(["--preset", "paper", "--task", "ball_in_cup_catch"]).return_window == 60  # Sec. 4.1
-    assert c2rl.parse_config(["--preset", "paper", "--task", "walker_walk"]).return_window == 10
-    assert c2rl.parse_config(["--preset", "cpu", "--task", "cartpole_swingup"]).action_repeat == 8
+    assert c2rl.parse_config(["--preset", "paper"])[0].batch_size == 50
+    assert c2rl.parse_config(["--preset", "paper", "--task", "ball_in_cup_catch"])[0].return_window == 60  # Sec. 4.1
+    assert c2rl.parse_config(["--preset", "paper", "--task", "walker_walk"])[0].return_window == 10
+    assert c2rl.parse_config(["--preset", "cpu", "--task", "cartpole_swingup"])[0].action_repeat == 8
 
 
 @pytest.mark.parametrize("cuda", [False, True])
 def test_preset_auto_is_paper_on_a_cuda_device_and_cpu_elsewhere(cuda, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
-    cfg = c2rl.parse_config([])
+    cfg = c2rl.parse_config([])[0]
     assert cfg.preset == ("paper" if cuda else "cpu")
     assert cfg.batch_size == (50 if cuda else c2rl.presets("cpu", "reacher_easy")["batch_size"])
-    assert c2rl.parse_config(["--device", "cpu"]).preset == "cpu"  # the device asked for decides
+    assert c2rl.parse_config(["--device", "cpu"])[0].preset == "cpu"  # the device asked for decides
 
 
 # --- Eq. 10: limited returns and their bins -------------------------------------------------------
@@ -556,9 +562,9 @@ def test_eq1_posterior_at_t_depends_on_no_observation_after_t():
     T = 6
     embed = torch.randn(T, 3, agent.wm.encoder.out_size, requires_grad=True)
     action = torch.randn(T, 3, 2)
-    post = agent.wm.rssm.observe(embed, action)
+    post, _ = agent.wm.rssm.observe(embed, action)
     for t in range(T):
-        (grad,) = torch.autograd.grad(post["post_mean"][t].sum() + post["stoch"][t].sum(), embed, retain_graph=True)
+        (grad,) = torch.autograd.grad(post["mean"][t].sum() + post["stoch"][t].sum(), embed, retain_graph=True)
         assert grad[t + 1:].abs().max().item() == 0 if t + 1 < T else True
         assert grad[: t + 1].abs().sum(dim=(1, 2)).min().item() > 0  # and on every step up to t
 
@@ -571,7 +577,7 @@ def test_eq1_rssm_prior_posterior_and_img_step_match_the_hand_written_oracle(mon
     a, e = torch.rand(N, 2, generator=g, dtype=torch.float64) * 2 - 1, torch.randn(N, agent.wm.encoder.out_size, generator=g, dtype=torch.float64)
     for got, want in zip(rssm.prior(h), o_prior(rssm, h)):
         torch.testing.assert_close(got, want)
-    for got, want in zip(rssm.obs_step(h, rssm.post_embed(e)), o_posterior(rssm, h, e)):
+    for got, want in zip(rssm.posterior(h, rssm.post_embed(e)), o_posterior(rssm, h, e)):
         torch.testing.assert_close(got, want)
     noise = RecordNoise(monkeypatch)
     h1, s1 = rssm.img_step(h, s, a)
@@ -589,7 +595,7 @@ def test_eq1_observe_chains_deter_step_and_the_posterior_from_a_zero_state(monke
     embed = torch.randn(T, B, agent.wm.encoder.out_size, generator=g, dtype=torch.float64)
     action = torch.rand(T, B, 2, generator=g, dtype=torch.float64) * 2 - 1
     noise = RecordNoise(monkeypatch)
-    post = rssm.observe(embed, action)
+    post, prior = rssm.observe(embed, action)
     h, s = torch.zeros(B, cfg.deter_size, dtype=torch.float64), torch.zeros(B, cfg.stoch_size, dtype=torch.float64)
     for t in range(T):
         h = o_gru(rssm.gru, o_elu(o_linear(rssm.img_in, torch.cat([s, action[t]], -1))), h)
@@ -597,7 +603,7 @@ def test_eq1_observe_chains_deter_step_and_the_posterior_from_a_zero_state(monke
         s = mean + std * noise.draws[t]
         torch.testing.assert_close(post["deter"][t], h)
         torch.testing.assert_close(post["stoch"][t], s)
-        for got, want in zip((post["prior_mean"][t], post["prior_std"][t]), o_prior(rssm, h)):
+        for got, want in zip((prior["mean"][t], prior["std"][t]), o_prior(rssm, h)):
             torch.testing.assert_close(got, want)
 
 
@@ -620,8 +626,10 @@ def test_eq9_world_model_loss_is_sscl_plus_reward_nll_plus_clamped_kl_plus_beta_
     g2, k2 = o_mlp(agent.wm.f2.g, z).reshape(T * B, -1), o_mlp(agent.wm.f2.k, e).reshape(T * B, -1)
     sscl, dscl = sscl_oracle(seq), dscl_oracle(g2 @ k2.T, batch["bins"].reshape(-1).tolist())
     nll = -torch.distributions.Normal(o_mlp(agent.wm.reward, z)[..., 0], 1.0).log_prob(batch["reward"]).mean().item()
-    kl = torch.distributions.kl_divergence(torch.distributions.Normal(post["post_mean"], post["post_std"]),
-                                           torch.distributions.Normal(post["prior_mean"], post["prior_std"])).sum(-1).mean().item()
+    prior = o_prior(agent.wm.rssm, post["deter"].detach().reshape(T * B, -1))  # p(s_t | h_t) of the same h_t
+    q = [post[k].detach().reshape(T * B, -1) for k in ("mean", "std")]
+    kl = torch.distributions.kl_divergence(torch.distributions.Normal(*q),
+                                           torch.distributions.Normal(*prior)).sum(-1).mean().item()
     for name, want in (("loss_sscl", sscl), ("loss_dscl", dscl), ("loss_reward", nll), ("kl", kl)):
         assert m[name].item() == pytest.approx(want, rel=1e-9), name
     assert loss.item() == pytest.approx(sscl + nll + max(kl, cfg.free_nats) + 0.7 * dscl, rel=1e-9)
@@ -998,12 +1006,12 @@ def test_bf16_runs_the_layers_in_bf16_and_the_scores_and_heads_in_float32():
     cfg = dataclasses.replace(cfg, precision="bf16")
     with c2rl.autocast(cfg.precision, "cpu"):
         embed = agent.wm.encoder(batch["obs"])
-        post = agent.wm.rssm.observe(embed, batch["action"])
+        post, _ = agent.wm.rssm.observe(embed, batch["action"])
         feat = c2rl.features(post["stoch"], post["deter"])
         logits = c2rl.batch_logits(agent.wm.f2, feat, embed)
         mean, std = agent.actor(feat)
     assert embed.dtype == torch.bfloat16  # convolutions in bf16
-    assert logits.dtype == post["post_mean"].dtype == post["deter"].dtype == mean.dtype == torch.float32
+    assert logits.dtype == post["mean"].dtype == post["deter"].dtype == mean.dtype == torch.float32
     assert all(p.dtype == torch.float32 for p in agent.parameters())  # fp32 master weights
 
 
@@ -1026,7 +1034,7 @@ def test_precision_auto_picks_bf16_only_where_the_cpu_has_bf16_units(units, monk
     assert c2rl.resolve_precision("bf16", torch.device("cpu"))[0] == "bf16"
     with c2rl.autocast(c2rl.resolve_precision("auto", torch.device("cpu"))[0], "cpu"):
         assert torch.is_autocast_enabled("cpu") == units
-    with pytest.raises(ValueError, match="resolved precision"):  # open_run resolves it, once
+    with pytest.raises(ValueError, match="resolved precision"):  # make_run resolves it, once
         c2rl.autocast("auto", "cpu")
 
 
@@ -1182,7 +1190,7 @@ def test_lockstep_evaluation_returns_each_episodes_one_at_a_time_return(tmp_path
             assert np.array_equal(x["obs"][0], y["obs"][0])
             np.testing.assert_allclose(x["action"], y["action"], atol=1e-4)
             assert x["reward"].sum() == pytest.approx(y["reward"].sum(), rel=1e-4, abs=1e-4)
-        assert a["returns"][name] == pytest.approx(b["returns"][name], rel=1e-4, abs=1e-4)
+        assert a["mean_returns"][name] == pytest.approx(b["mean_returns"][name], rel=1e-4, abs=1e-4)
     firsts = [ep["action"][1] for ep in a["episodes"]["eval_return"]]
     assert not np.allclose(firsts[0], firsts[1])  # the episodes differ: not one episode played three times
 
@@ -1200,10 +1208,10 @@ def test_lockstep_episodes_that_end_early_leave_the_batch_and_the_rest_go_on():
 
 def test_training_rows_are_the_same_with_lockstep_or_one_at_a_time_evaluation(tmp_path, monkeypatch):
     kw = dict(steps=600, eval_every=200, eval_episodes=2, deterministic=True, threads=1)
-    c2rl.train(tiny_cfg(tmp_path / "a", **kw), quiet=True)
+    train(tiny_cfg(tmp_path / "a", **kw), tmp_path / "a" / "run")
     real = c2rl.evaluate
     monkeypatch.setattr(c2rl, "evaluate", lambda run, cfg: real(run, cfg, lockstep=False))
-    c2rl.train(tiny_cfg(tmp_path / "b", **kw), quiet=True)
+    train(tiny_cfg(tmp_path / "b", **kw), tmp_path / "b" / "run")
     rows_a, rows_b = rows_without_wall(tmp_path / "a" / "run"), rows_without_wall(tmp_path / "b" / "run")
     assert [r for r in rows_a if "eval_return" not in r] == [r for r in rows_b if "eval_return" not in r]
     evals = [(r["eval_return"], q["eval_return"]) for r, q in zip(rows_a, rows_b) if "eval_return" in r]
@@ -1246,15 +1254,16 @@ def test_action_stats_of_an_episode_name_a_constant_edge_action():
 
 # --- the training loop: small real runs -----------------------------------------------------------
 
-def test_every_counts_due_intervals():
-    every = c2rl.Every(500)
-    assert [every(s) for s in (0, 400, 1000, 1200, 2600)] == [1, 0, 2, 0, 3]
+def test_intervals_count_the_due_ones():
+    intervals = c2rl.Intervals(500)
+    assert [intervals.due(s) for s in (0, 400, 1000, 1200, 2600)] == [1, 0, 2, 0, 3]
 
 
 def test_tiny_training_run_on_dm_control_logs_finite_losses_and_an_evaluation(tmp_path):
     cfg = tiny_cfg(tmp_path)
-    summary = c2rl.train(cfg, quiet=True)
-    rows = read_metrics(cfg.logdir)
+    logdir = str(tmp_path / "run")
+    summary = train(cfg, logdir)
+    rows = read_metrics(logdir)
     assert all("env_steps" in r for r in rows)
     losses = [r for r in rows if "loss_sscl" in r]
     assert losses, "no training row"
@@ -1269,13 +1278,14 @@ def test_tiny_training_run_on_dm_control_logs_finite_losses_and_an_evaluation(tm
     evals = [r for r in rows if "eval_return" in r]
     assert evals and math.isfinite(evals[-1]["eval_return"])
     assert summary["env_steps"] >= cfg.steps
-    assert (Path(cfg.logdir) / "checkpoints" / "latest.pt").exists()
+    assert (Path(logdir) / "checkpoints" / "latest.pt").exists()
 
 
 def test_tiny_run_trains_every_loss_row_names_its_losses_cvrl(tmp_path):
     cfg = tiny_cfg(tmp_path, method="cvrl", task="cartpole_swingup", steps=200)
-    c2rl.train(cfg, quiet=True)
-    rows = [r for r in read_metrics(cfg.logdir) if "loss_cvrl" in r]
+    logdir = str(tmp_path / "run")
+    train(cfg, logdir)
+    rows = [r for r in read_metrics(logdir) if "loss_cvrl" in r]
     assert rows and all(math.isfinite(r["loss_cvrl"]) and "loss_dscl" not in r for r in rows)
 
 
@@ -1286,7 +1296,7 @@ def test_evaluation_episodes_use_the_evaluation_action(tmp_path, monkeypatch):
     monkeypatch.setattr(c2rl, "run_episode", lambda env, policy: episodes.append((env, policy)) or real_episode(env, policy))
     monkeypatch.setattr(c2rl.Agent, "act", lambda self, obs, state, explore, noise, draws=None: acts.append(
         (len(obs), explore, noise, draws is not None)) or real_act(self, obs, state, explore, noise, draws))
-    c2rl.train(tiny_cfg(tmp_path, steps=300, eval_every=200, eval_episodes=2), quiet=True)
+    train(tiny_cfg(tmp_path, steps=300, eval_every=200, eval_episodes=2), tmp_path / "run")
     evals = [a for a in acts if a[3]]  # the acting steps with an evaluation's pre-drawn noise
     assert len(evals) == 3 * 50 and all(a == (2, False, 0.0, True) for a in evals)  # 3 evaluations (0, 200, the end), 2 episodes side by side
     assert not any(env is runs[0].eval_envs["eval_return"] for env, _ in episodes)
@@ -1308,10 +1318,11 @@ def test_a_non_finite_loss_stops_the_run_naming_the_loss(tmp_path, monkeypatch, 
 
 def test_every_field_is_documented_in_help(capsys):
     with pytest.raises(SystemExit):
-        c2rl.parse_config(["--help"])
+        c2rl.parse_config(["--help"])[0]
     out = capsys.readouterr().out
-    for f in c2rl.dataclasses.fields(c2rl.Config):
+    for f in [*c2rl.dataclasses.fields(c2rl.Config), *c2rl.dataclasses.fields(c2rl.RunDirFlags)]:
         assert "--" + f.name.replace("_", "-") in out
+    assert "run directory:" in out  # bookkeeping flags apart from the hyperparameters
 
 
 @pytest.mark.parametrize("argv", [["--task", "nonexistent"], ["--beta", "-1"], ["--return-window", "0"],
@@ -1346,6 +1357,7 @@ def test_ctrl_c_while_starting_is_one_line_and_exit_130(tmp_path):
 
 def test_a_second_ctrl_c_while_the_run_stops_lets_the_stop_finish(tmp_path, monkeypatch, capsys):
     cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
+    logdir = str(tmp_path / "run")
     sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
     real_close = c2rl.Logger.close
 
@@ -1353,11 +1365,11 @@ def test_a_second_ctrl_c_while_the_run_stops_lets_the_stop_finish(tmp_path, monk
         os.kill(os.getpid(), signal.SIGINT)
         real_close(self)
     monkeypatch.setattr(c2rl.Logger, "close", close_after_a_second_ctrl_c)
-    main_fails(["--preset", "tiny", "--logdir", cfg.logdir, "--steps", 600, "--train-steps", 20,
+    main_fails(["--preset", "tiny", "--logdir", logdir, "--steps", 600, "--train-steps", 20,
                 "--eval-every", 200, "--deterministic", "--threads", 1],
-               capsys, f"--resume {cfg.logdir}", code=130)
+               capsys, f"--resume {logdir}", code=130)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # pytest's handler is back
-    assert 0 < c2rl.load_checkpoint(Path(cfg.logdir))["counters"]["env_steps"] < 600  # resumable
+    assert 0 < c2rl.load_checkpoint(Path(logdir))["counters"]["env_steps"] < 600  # resumable
 
 
 def test_cli_unknown_task_names_valid_tasks_without_traceback():
@@ -1399,17 +1411,20 @@ def dir_snapshot(d: Path) -> dict:
 
 def test_run_two_tiny_cpu_runs_with_one_seed_write_identical_metrics(tmp_path):
     a = tiny_cfg(tmp_path / "a", deterministic=True)
+    a_logdir = str(tmp_path / "a" / "run")
     b = tiny_cfg(tmp_path / "b", deterministic=True)
-    c2rl.train(a, quiet=True)
-    c2rl.train(b, quiet=True)
-    assert rows_without_wall(a.logdir) == rows_without_wall(b.logdir)
-    assert any("loss_dscl" in r for r in rows_without_wall(a.logdir))
+    b_logdir = str(tmp_path / "b" / "run")
+    train(a, a_logdir)
+    train(b, b_logdir)
+    assert rows_without_wall(a_logdir) == rows_without_wall(b_logdir)
+    assert any("loss_dscl" in r for r in rows_without_wall(a_logdir))
 
 
 def test_run_directory_holds_config_metrics_episodes_checkpoint_and_videos(tmp_path):
     cfg = tiny_cfg(tmp_path, video_every=1)
-    c2rl.train(cfg, quiet=True)
-    d = Path(cfg.logdir)
+    logdir = str(tmp_path / "run")
+    train(cfg, logdir)
+    d = Path(logdir)
     assert json.loads((d / "config.json").read_text())["beta"] == cfg.beta
     episodes = c2rl.episode_files(d / "episodes")
     assert [i for i, _ in episodes] == list(range(len(episodes))) and episodes
@@ -1425,9 +1440,10 @@ def test_run_directory_holds_config_metrics_episodes_checkpoint_and_videos(tmp_p
 
 def test_run_json_records_the_code_the_machine_and_every_start_of_the_run(tmp_path):
     cfg = tiny_cfg(tmp_path, steps=200, eval_every=1000)
-    c2rl.train(cfg, quiet=True)
-    c2rl.train(dataclasses.replace(cfg, resume=cfg.logdir, steps=300, threads=1), quiet=True)
-    runs = json.loads((Path(cfg.logdir) / "run.json").read_text())["runs"]
+    logdir = str(tmp_path / "run")
+    train(cfg, logdir)
+    train(dataclasses.replace(cfg, steps=300, threads=1), logdir, resume=True)
+    runs = json.loads((Path(logdir) / "run.json").read_text())["runs"]
     assert [r["env_steps"] for r in runs] == [0, 200] and [r["threads"] for r in runs] == [2, 1]
     git = subprocess.run(["git", "-C", str(HERE), "rev-parse", "HEAD"], capture_output=True, text=True)
     for r in runs:
@@ -1436,10 +1452,10 @@ def test_run_json_records_the_code_the_machine_and_every_start_of_the_run(tmp_pa
         assert r["torch"] == torch.__version__ and r["device"] == "cpu" and r["cpu"]
         assert [r[name] for name in ("mujoco", "dm_control", "numpy")] == [
             importlib.metadata.version(name) for name in ("mujoco", "dm-control", "numpy")]
-        assert r["precision"] == json.loads((Path(cfg.logdir) / "config.json").read_text())["precision"]
+        assert r["precision"] == json.loads((Path(logdir) / "config.json").read_text())["precision"]
         assert (r["cpu_flags"]["amx_bf16"] or r["cpu_flags"]["avx512_bf16"]) == c2rl.cpu_has_bf16_units()
-    c2rl.train(dataclasses.replace(cfg, resume=cfg.logdir, steps=300), quiet=True)  # finished: nothing changes
-    assert len(json.loads((Path(cfg.logdir) / "run.json").read_text())["runs"]) == 2
+    train(dataclasses.replace(cfg, steps=300), logdir, resume=True)  # finished: nothing changes
+    assert len(json.loads((Path(logdir) / "run.json").read_text())["runs"]) == 2
 
 
 def test_provenance_outside_a_git_checkout_says_so(monkeypatch):
@@ -1500,26 +1516,29 @@ def test_run_sigterm_writes_a_checkpoint_and_the_run_resumes(tmp_path):
 
 def test_run_finished_run_resumed_again_changes_nothing(tmp_path):
     cfg = tiny_cfg(tmp_path, steps=200)
-    c2rl.train(cfg, quiet=True)
-    before = dir_snapshot(cfg.logdir)
-    assert c2rl_cli("--resume", cfg.logdir).returncode == 0
-    assert dir_snapshot(cfg.logdir) == before
+    logdir = str(tmp_path / "run")
+    train(cfg, logdir)
+    before = dir_snapshot(logdir)
+    assert c2rl_cli("--resume", logdir).returncode == 0
+    assert dir_snapshot(logdir) == before
 
 
 def test_run_non_finite_loss_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     monkeypatch.setattr(c2rl, "dscl_loss", lambda logits, bins: logits.sum() * float("nan"))
     cfg = tiny_cfg(tmp_path)
+    logdir = str(tmp_path / "run")
     with pytest.raises(c2rl.NonFiniteLoss):
-        c2rl.train(cfg, quiet=True)
-    ckpt = c2rl.load_checkpoint(cfg.logdir)
+        train(cfg, logdir)
+    ckpt = c2rl.load_checkpoint(logdir)
     assert all(torch.isfinite(v).all() for v in ckpt["agent"].values() if v.is_floating_point())
 
 
 def test_run_bad_resume_inputs_exit_2_and_overwrite_nothing(tmp_path):
     assert c2rl_cli("--resume", tmp_path / "nothing").returncode == 2
     cfg = tiny_cfg(tmp_path, steps=200)
-    c2rl.train(cfg, quiet=True)
-    d = Path(cfg.logdir)
+    logdir = str(tmp_path / "run")
+    train(cfg, logdir)
+    d = Path(logdir)
     before = dir_snapshot(d)
     for args, message in [(["--resume", d, "--beta", 0.5], "beta"),  # disagrees with the checkpoint
                           (["--preset", "tiny", "--logdir", d], "already holds a run")]:  # would overwrite
@@ -1563,27 +1582,28 @@ INTERRUPT_RUN = dict(steps=600, train_steps=20, eval_every=200, deterministic=Tr
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
-    cfg = tiny_cfg(tmp_path_factory.mktemp("ref"), **INTERRUPT_RUN)
-    c2rl.train(cfg, quiet=True)
-    return rows_without_wall(cfg.logdir)
+    logdir = tmp_path_factory.mktemp("ref") / "run"
+    train(tiny_cfg(logdir.parent, **INTERRUPT_RUN), logdir)
+    return rows_without_wall(logdir)
 
 
 @pytest.mark.parametrize("where", ["training phase", "evaluation"])
 def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, tmp_path, monkeypatch, uninterrupted):
     cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
+    logdir = str(tmp_path / "run")
     if where == "training phase":  # in the middle of the phase that ends at env step 300
         sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
     else:  # during the evaluation at env step 400
         sigint_on_call(monkeypatch, "step_draws", 2 * 50 + 7)  # 50 acting steps an evaluation: mid-way through the third
     with pytest.raises(c2rl.Interrupted):
-        c2rl.train(cfg, quiet=True)
+        train(cfg, logdir)
     monkeypatch.undo()
-    wall_before = max(r.get("wall_s", 0) for r in read_metrics(cfg.logdir))
-    c2rl.train(dataclasses.replace(cfg, resume=cfg.logdir), quiet=True)
-    assert rows_without_wall(cfg.logdir) == uninterrupted  # nothing lost, nothing twice, same numbers
-    walls = [r["wall_s"] for r in read_metrics(cfg.logdir) if "wall_s" in r]
+    wall_before = max(r.get("wall_s", 0) for r in read_metrics(logdir))
+    train(cfg, logdir, resume=True)
+    assert rows_without_wall(logdir) == uninterrupted  # nothing lost, nothing twice, same numbers
+    walls = [r["wall_s"] for r in read_metrics(logdir) if "wall_s" in r]
     assert walls == sorted(walls) and walls[-1] > wall_before  # wall time carries on over the resume
-    steps = tb_steps(cfg.logdir)
+    steps = tb_steps(logdir)
     assert steps["charts/eval_return"] == [r["env_steps"] for r in uninterrupted if "eval_return" in r]
     assert steps["losses/sscl"] == [r["env_steps"] for r in uninterrupted if "loss_sscl" in r]  # each step once
 
@@ -1592,11 +1612,12 @@ def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, t
 def interrupted_run(tmp_path, monkeypatch):
     """A tiny run stopped by SIGINT mid-phase: it has rows and an episode after its checkpoint."""
     cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
+    logdir = str(tmp_path / "run")
     sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
     with pytest.raises(c2rl.Interrupted):
-        c2rl.train(cfg, quiet=True)
+        train(cfg, logdir)
     monkeypatch.undo()
-    d = Path(cfg.logdir)
+    d = Path(logdir)
     assert d.joinpath("metrics.jsonl").stat().st_size > c2rl.load_checkpoint(d)["counters"]["metrics_bytes"]
     return d
 
@@ -1614,6 +1635,7 @@ def episode_index(name: str) -> int:
 @pytest.mark.parametrize("where", ["episode boundary", "training phase", "evaluation"])
 def test_a_resume_sets_aside_exactly_what_was_written_after_the_checkpoint(where, tmp_path, monkeypatch):
     cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
+    logdir = str(tmp_path / "run")
     if where == "episode boundary":  # the 4th episode's file is written, its row and checkpoint are not
         real, saved = c2rl.save_episode, []
 
@@ -1628,16 +1650,16 @@ def test_a_resume_sets_aside_exactly_what_was_written_after_the_checkpoint(where
     else:  # mid-way through the third evaluation (50 acting steps each)
         sigint_on_call(monkeypatch, "step_draws", 2 * 50 + 7)
     with pytest.raises(c2rl.Interrupted):
-        c2rl.train(cfg, quiet=True)
+        train(cfg, logdir)
     monkeypatch.undo()
-    d = Path(cfg.logdir)
+    d = Path(logdir)
     counters = c2rl.load_checkpoint(d)["counters"]
     before, cut = run_files(d), counters["metrics_bytes"]
     episodes = {n: b for n, b in before.items() if n.startswith("episodes/")}
     after = {Path(n).name: b for n, b in episodes.items() if episode_index(n) >= counters["episodes"]}
     if where != "evaluation":  # an evaluation begins right after a checkpoint: nothing to set aside
         assert after or len(before["metrics.jsonl"]) > cut
-    c2rl.train(dataclasses.replace(cfg, resume=cfg.logdir), quiet=True)
+    train(cfg, logdir, resume=True)
     now = run_files(d)
     assert now.get("metrics.after_checkpoint.jsonl", b"") == before["metrics.jsonl"][cut:]  # exactly the rows after it
     assert now["metrics.jsonl"][:cut] == before["metrics.jsonl"][:cut]  # nothing before it moved
@@ -1671,10 +1693,11 @@ def test_rows_changed_before_the_checkpoints_cut_are_refused_not_cut_mid_row(edi
 
 def test_a_checkpoint_of_another_run_is_refused(interrupted_run, tmp_path, capsys):
     other = tiny_cfg(tmp_path / "other", seed=1, steps=200, threads=1)
-    c2rl.train(other, quiet=True)
+    other_logdir = str(tmp_path / "other" / "run")
+    train(other, other_logdir)
     before = run_files(interrupted_run)
     shutil.copy(interrupted_run / "checkpoints" / "latest.pt", tmp_path / "own.pt")
-    shutil.copy(Path(other.logdir) / "checkpoints" / "latest.pt", interrupted_run / "checkpoints" / "latest.pt")
+    shutil.copy(Path(other_logdir) / "checkpoints" / "latest.pt", interrupted_run / "checkpoints" / "latest.pt")
     main_fails(["--resume", interrupted_run], capsys, "belongs to another run")
     assert run_files(interrupted_run) == before
     assert json.loads((interrupted_run / "config.json").read_text())["seed"] == 0
@@ -1721,16 +1744,27 @@ def test_an_allocation_too_large_for_the_machine_is_one_line_and_writes_no_run(t
     assert not (tmp_path / "run").exists()
 
 
+def test_a_checkpoint_whose_config_holds_the_run_directory_flags_resumes(interrupted_run):
+    path = interrupted_run / "checkpoints" / "latest.pt"
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["config"].update(logdir=str(interrupted_run), resume="", allow_missing_episodes=False,
+                          allow_short_metrics=False)  # as versions before RunDirFlags wrote it
+    torch.save(ckpt, path)
+    assert c2rl.main(["--resume", str(interrupted_run), "--threads", "1"]) == 0
+    assert not set(c2rl.RUN_DIR_FLAGS) & set(json.loads((interrupted_run / "config.json").read_text()))
+
+
 def test_an_episode_set_aside_by_an_earlier_stop_is_never_replaced(interrupted_run):
     counters = c2rl.load_checkpoint(interrupted_run)["counters"]
     late = [p for i, p in c2rl.episode_files(interrupted_run / "episodes") if i >= counters["episodes"]]
     assert late
     first = {p.name: p.read_bytes() for p in late}
-    cfg = c2rl.Config(**{**c2rl.load_checkpoint(interrupted_run)["config"], "resume": str(interrupted_run)})
-    c2rl.RunDir(cfg).set_aside_after(counters)
+    cfg = c2rl.Config(**c2rl.load_checkpoint(interrupted_run)["config"])
+    where = c2rl.RunDirFlags(resume=str(interrupted_run))
+    c2rl.RunDir(cfg, where).set_aside_after(counters["episodes"])
     for p in late:  # a later stop leaves episodes of the same names after the same checkpoint
         p.write_bytes(b"the second stop's " + p.name.encode())
-    c2rl.RunDir(cfg).set_aside_after(counters)
+    c2rl.RunDir(cfg, where).set_aside_after(counters["episodes"])
     aside = {p.name: p.read_bytes() for p in (interrupted_run / "episodes" / "after_checkpoint").iterdir()}
     assert len(aside) == 2 * len(late)
     assert all(aside[name] == b for name, b in first.items())  # the first stop's, untouched
@@ -1853,6 +1887,7 @@ def test_run_directory_has_one_writer_and_names_the_pid_that_holds_it(tmp_path):
 
 def test_run_a_full_disk_is_one_line_and_the_run_resumes_to_the_same_metrics(tmp_path, monkeypatch, capsys, uninterrupted):
     cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
+    logdir = str(tmp_path / "run")
     real, calls = np.savez_compressed, [0]
 
     def full_disk(*a, **k):  # the fourth episode finds no space left
@@ -1861,13 +1896,13 @@ def test_run_a_full_disk_is_one_line_and_the_run_resumes_to_the_same_metrics(tmp
             raise OSError(28, "No space left on device")
         return real(*a, **k)
     monkeypatch.setattr(np, "savez_compressed", full_disk)
-    argv = ["--preset", "tiny", "--logdir", cfg.logdir, "--steps", "600", "--train-steps", "20",
+    argv = ["--preset", "tiny", "--logdir", logdir, "--steps", "600", "--train-steps", "20",
             "--eval-every", "200", "--deterministic", "--threads", "1"]  # INTERRUPT_RUN
     main_fails(argv, capsys, "No space left on device")
     monkeypatch.undo()
-    assert not list(Path(cfg.logdir, "episodes").glob("*.tmp"))  # no half-written episode left
-    assert c2rl.main(["--resume", cfg.logdir]) == 0
-    assert rows_without_wall(cfg.logdir) == uninterrupted
+    assert not list(Path(logdir, "episodes").glob("*.tmp"))  # no half-written episode left
+    assert c2rl.main(["--resume", logdir]) == 0
+    assert rows_without_wall(logdir) == uninterrupted
 
 
 def test_run_signal_while_a_video_is_written_is_exit_130_and_leaves_no_partial_mp4(tmp_path, monkeypatch, capsys):
@@ -2132,10 +2167,11 @@ def test_cli_bad_video_dir_exits_2_and_writes_no_run(tmp_path, setup):
 def test_tiny_natural_run_evaluates_on_training_videos_too_without_changing_training(tmp_path):
     kw = dict(background="natural", steps=400, eval_every=200, deterministic=True, threads=1)
     plain, both = tiny_cfg(tmp_path / "a", **kw), tiny_cfg(tmp_path / "b", eval_train_videos=True, **kw)
-    summary = c2rl.train(plain, quiet=True)
+    plain_logdir, both_logdir = tmp_path / "a" / "run", tmp_path / "b" / "run"
+    summary = train(plain, plain_logdir)
     assert summary["env_steps"] >= 400 and math.isfinite(summary["eval_return"])
-    c2rl.train(both, quiet=True)
-    rows_a, rows_b = rows_without_wall(plain.logdir), rows_without_wall(both.logdir)
+    train(both, both_logdir)
+    rows_a, rows_b = rows_without_wall(plain_logdir), rows_without_wall(both_logdir)
     evals = [r for r in rows_b if "eval_return" in r]
     assert len(evals) == 3 and all(math.isfinite(r["eval_return_train"]) for r in evals)
     # the extra evaluation has its own environment and playback: training is exactly the same
@@ -2234,10 +2270,11 @@ def test_experiments_bad_files_and_arguments_are_one_line_naming_the_file(tmp_pa
 
 def test_analyze_a_truncated_episode_is_one_line(tmp_path, capsys):
     cfg = tiny_cfg(tmp_path, steps=300, prefill=1000)
-    c2rl.train(cfg, quiet=True)
-    episode = c2rl.episode_files(Path(cfg.logdir) / "episodes")[-1][1]
+    logdir = str(tmp_path / "run")
+    train(cfg, logdir)
+    episode = c2rl.episode_files(Path(logdir) / "episodes")[-1][1]
     episode.write_bytes(episode.read_bytes()[:100])
-    assert experiments.main(["analyze", cfg.logdir]) == 2
+    assert experiments.main(["analyze", logdir]) == 2
     err = capsys.readouterr().err
     assert f"episode {episode.name} is unreadable" in err and len(err.strip().splitlines()) == 1
 
@@ -2283,6 +2320,11 @@ def test_every_output_path_is_proved_writable_before_the_work_starts(tmp_path, m
         assert experiments.main(argv) == 2, argv
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and argv[-1] in err and "Traceback" not in err, err
+    monkeypatch.setattr(natural_bg, "load_source", never)  # the background preview's strip
+    for out in (f"{UNWRITABLE}.png", str(tmp_path)):
+        assert natural_bg.main(["--task", "reacher_easy", "--out", out]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and out in err, err
     (tmp_path / "root" / "summary.md").mkdir(parents=True)  # a sweep's outputs: before any run starts
     for root in (tmp_path / "root", Path(UNWRITABLE)):
         assert experiments.main(["sweep", "--tasks", "reacher_easy", "--logdir", str(root), "--preset", "tiny"]) == 2
@@ -2406,8 +2448,9 @@ def test_eq15_pairs_are_drawn_by_the_dscl_division():
 
 def test_analyze_a_tiny_run_gives_finite_similarities_for_both_pair_kinds(tmp_path):
     cfg = tiny_cfg(tmp_path, task="cartpole_swingup")  # dense rewards: many bins
-    c2rl.train(cfg, quiet=True)
-    r = experiments.analyze(Path(cfg.logdir), tmp_path / "sim.png")
+    logdir = str(tmp_path / "run")
+    train(cfg, logdir)
+    r = experiments.analyze(Path(logdir), tmp_path / "sim.png")
     for kind in ("positive", "negative"):
         assert r[kind]["pairs"] > 0 and math.isfinite(r[kind]["mean"]) and math.isfinite(r[kind]["std"])
     assert (tmp_path / "sim.png").exists()
@@ -2443,19 +2486,20 @@ def test_baseline_plays_the_runs_own_evaluation_episodes(tmp_path, monkeypatch, 
     monkeypatch.setattr(c2rl.Agent, "act", lambda self, obs, state, explore, noise, draws=None: (
         torch.tensor([[-1.0, 0.5]]).expand(len(obs), 2), state) if draws is not None else real(self, obs, state, explore, noise))
     cfg = tiny_cfg(tmp_path, task="reacher_easy", steps=600, eval_episodes=2)
-    c2rl.train(cfg, quiet=True)
-    evals = [r["eval_return"] for r in read_metrics(cfg.logdir) if "eval_return" in r]
-    steps, run_returns, policy_returns = experiments.baseline(Path(cfg.logdir), [-1, 0.5])["eval_return"]
+    logdir = str(tmp_path / "run")
+    train(cfg, logdir)
+    evals = [r["eval_return"] for r in read_metrics(logdir) if "eval_return" in r]
+    steps, run_returns, policy_returns = experiments.baseline(Path(logdir), [-1, 0.5])["eval_return"]
     assert len(evals) == 4 and len(set(evals)) > 1  # the targets differ from evaluation to evaluation
     np.testing.assert_allclose(run_returns, evals)
     np.testing.assert_allclose(policy_returns, evals, rtol=1e-5)
-    assert not np.allclose(experiments.baseline(Path(cfg.logdir), [1, 1])["eval_return"][2], evals)
-    random = experiments.baseline(Path(cfg.logdir))["eval_return"][2]
+    assert not np.allclose(experiments.baseline(Path(logdir), [1, 1])["eval_return"][2], evals)
+    random = experiments.baseline(Path(logdir))["eval_return"][2]
     assert random.shape == (4,) and np.all(np.isfinite(random))
-    assert experiments.main(["baseline", cfg.logdir, "--action", "-1", "0.5"]) == 0
+    assert experiments.main(["baseline", logdir, "--action", "-1", "0.5"]) == 0
     assert "beside --action -1 0.5 on the same episodes" in capsys.readouterr().out
     for bad in (["-1"], ["2", "0"], ["nan", "nan"]):
-        assert experiments.main(["baseline", cfg.logdir, "--action", *bad]) == 2
+        assert experiments.main(["baseline", logdir, "--action", *bad]) == 2
         err = capsys.readouterr().err
         assert "--action" in err and len(err.strip().splitlines()) == 1
 
@@ -2499,12 +2543,13 @@ def test_costs_are_the_phase_timings_of_a_runs_rows_per_5k_env_steps(tmp_path, c
 
 def test_a_runs_rows_carry_each_phases_seconds(tmp_path):
     cfg = tiny_cfg(tmp_path, steps=300)
-    c2rl.train(cfg, quiet=True)
-    rows = read_metrics(cfg.logdir)
+    logdir = str(tmp_path / "run")
+    train(cfg, logdir)
+    rows = read_metrics(logdir)
     assert all(r["collect_s"] > 0 for r in rows if "train_return" in r)
     assert all(r["train_s"] > 0 and r["updates"] == cfg.train_steps for r in rows if "loss_model" in r)
     assert all(r["eval_s"] > 0 for r in rows if "eval_return" in r)
-    c = experiments.costs(Path(cfg.logdir))
+    c = experiments.costs(Path(logdir))
     assert c["updates"] == pytest.approx(sum(r.get("updates", 0) for r in rows) * 5000 / 300)
 
 
@@ -2589,9 +2634,10 @@ def test_experiments_welch_interval_and_the_comparison_reading(tmp_path):
 
 def test_analyze_a_run_that_never_trained_uses_the_range_of_its_episodes(tmp_path):
     cfg = tiny_cfg(tmp_path, task="cartpole_swingup", steps=300, prefill=1000)  # random actions only
-    c2rl.train(cfg, quiet=True)
-    assert not math.isfinite(c2rl.load_checkpoint(cfg.logdir)["return_range"][0])  # no batch was sampled
-    r = experiments.analyze(Path(cfg.logdir), None)
+    logdir = str(tmp_path / "run")
+    train(cfg, logdir)
+    assert not math.isfinite(c2rl.load_checkpoint(logdir)["return_range"][0])  # no batch was sampled
+    r = experiments.analyze(Path(logdir), None)
     assert r["episodes"] >= 2 and r["bins"] > 1 and r["positive"]["pairs"] > 0
 
 
