@@ -223,6 +223,8 @@ def baseline(run_dir: Path, action=None, seed: int = 0) -> dict:
     environments (cfg.seed + c2rl.EVAL_SEED_OFFSETS), cfg.eval_episodes episodes per evaluation,
     so the same initial states (targets, poses) one by one; physics only, no frames (a background
     changes the pixels, never the physics)."""
+    if not 0 <= seed < 2 ** 31:
+        raise ValueError(f"--seed must be in [0, 2^31), got {seed}")
     run = read_run(run_dir)
     if not len(run["returns"]):
         raise ValueError(f"{run_dir} has no evaluation yet: nothing to set a baseline beside")
@@ -363,6 +365,8 @@ def similarity_experiment(task: str, episodes: int, updates: int, seed: int, pre
     if updates < 1 or episodes < 2:
         raise ValueError(f"--updates must be >= 1 and --episodes >= 2 (pairs come from different episodes), "
                          f"got {updates} and {episodes}")
+    if not 0 <= seed < 2 ** 31:
+        raise ValueError(f"--seed must be in [0, 2^31), got {seed}")
     if out is not None:  # before the experiment, not after it
         check_out(out)
     if preset == "auto":  # as c2rl.py's --preset auto on this machine: the experiment runs on the CPU
@@ -371,6 +375,11 @@ def similarity_experiment(task: str, episodes: int, updates: int, seed: int, pre
     precision = c2rl.resolve_precision("auto", torch.device("cpu"))[0]
     base = {**c2rl.presets(preset, task), "task": task, "preset": preset, "seed": seed, "precision": precision}
     cfg0 = c2rl.Config(**base)
+    frames = episodes * (cfg0.time_limit // cfg0.action_repeat + 1) * cfg0.image_size ** 2 * 3
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") if hasattr(os, "sysconf") else 0
+    if memory and frames > memory:  # the dataset is held in memory: refused now, not after hours
+        raise ValueError(f"--episodes {episodes}: their frames need {frames / 2 ** 30:.0f} GiB, more than "
+                         f"this machine's {memory / 2 ** 30:.0f} GiB")
     env = c2rl.DMCEnv.from_config(cfg0)
     policy = c2rl.RandomPolicy(np.random.default_rng(seed), env.action_dim)
     data = [c2rl.run_episode(env, policy) for _ in range(episodes)]
@@ -530,6 +539,8 @@ def check_root(root: Path):
 
 def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], parallel: int = 1,
           ray_address: str | None = None, quiet: bool = False, seed_first: bool = False) -> dict:
+    if parallel < 1:
+        raise ValueError(f"--parallel must be >= 1 (runs at a time), got {parallel}")
     check_grid(tasks, methods, betas, seeds, passthrough)
     check_root(root)
     if "--threads" not in passthrough:  # share the cores between concurrent runs

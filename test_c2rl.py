@@ -2333,6 +2333,21 @@ def test_every_output_path_is_proved_writable_before_the_work_starts(tmp_path, m
     assert sorted(p.name for p in (tmp_path / "root").iterdir()) == ["summary.md"]  # nothing created
 
 
+def test_experiment_numbers_out_of_range_are_one_line_naming_the_flag(tmp_path, capsys):
+    run = tmp_path / "run"
+    write_run(run, {"task": "reacher_easy", "method": "c2rl", "beta": 1.5, "seed": 0, "steps": 200},
+              [{"env_steps": s, "eval_return": 1.0} for s in (0, 200)])
+    for argv, flag in ((["baseline", str(run), "--seed", "-1"], "--seed"),
+                       (["similarity", "--preset", "tiny", "--seed", "-1"], "--seed"),
+                       (["similarity", "--preset", "tiny", "--episodes", str(10 ** 12)], "--episodes"),
+                       (["sweep", "--tasks", "reacher_easy", "--parallel", "0", "--logdir", str(tmp_path / "s")],
+                        "--parallel")):
+        assert experiments.main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and flag in err, err
+    assert not (tmp_path / "s").exists()
+
+
 def test_sweep_ctrl_c_stops_its_running_run_at_a_checkpoint_and_starts_no_other(tmp_path):
     argv = [sys.executable, str(HERE / "experiments.py"), "sweep", "--tasks", "reacher_easy", "--seeds", "0", "1",
             "--logdir", str(tmp_path), "--preset", "tiny", "--steps", "100000", "--threads", "1"]
