@@ -1656,6 +1656,9 @@ class RunDir:
         self.record.update({k: v for k, v in self.ckpt["counters"].items() if k in self.record})
 
     def _refuse_files(self):
+        if self.path.is_symlink() and not self.path.exists():
+            raise BadInput(f"--logdir {self.path} is a symbolic link to {os.readlink(self.path)}, "
+                           f"which does not exist; create it or choose another directory")
         if self.path.exists() and not self.path.is_dir():
             raise BadInput(f"--logdir {self.path} is a file, not a directory; choose a directory")
         if _holds_files(self.path):

@@ -1859,6 +1859,12 @@ def test_run_resume_with_precision_auto_takes_the_runs_precision(interrupted_run
     assert c2rl.main(["--resume", str(interrupted_run), "--precision", "auto"]) == 0
 
 
+def test_run_logdir_that_is_a_dangling_symlink_says_so(tmp_path, capsys):
+    (tmp_path / "link").symlink_to(tmp_path / "gone")
+    main_fails(["--preset", "tiny", "--logdir", tmp_path / "link"], capsys, f"symbolic link to {tmp_path / 'gone'}")
+    assert not (tmp_path / "gone").exists()
+
+
 def test_run_logdir_that_is_a_file_says_so_and_advises_no_resume(tmp_path, capsys):
     (tmp_path / "file").write_text("mine")
     err = main_fails(["--preset", "tiny", "--logdir", tmp_path / "file"], capsys, "is a file, not a directory")
