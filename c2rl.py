@@ -64,6 +64,7 @@ import re
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -1445,6 +1446,14 @@ def default_logdir(cfg: Config) -> Path:
     return Path("runs") / f"{cfg.task}__{cfg.method}__seed{cfg.seed}__{stamp}"
 
 
+def prove_writable(directory: Path):
+    """Create and remove a 4 KiB file in `directory`, OSError if it cannot take one: bytes, not an
+    empty file, so a full disk fails this too; the file is gone however it ends."""
+    with tempfile.NamedTemporaryFile(dir=directory, prefix=".write_test.") as f:
+        f.write(b"0" * 4096)
+        f.flush()
+
+
 def atomic_write(path: Path, write):
     """write(tmp) then os.replace(tmp, path): path is the old file or the new one, never half of
     one; a failed write leaves no temp file behind."""
@@ -1711,13 +1720,10 @@ class RunDir:
         try:
             for sub in ("episodes", "checkpoints", "videos"):
                 (self.path / sub).mkdir(parents=True, exist_ok=True)
-                probe = self.path / sub / ".write_test"
-                probe.write_bytes(b"0" * 4096)  # bytes, not an empty file: a full disk fails this
-                probe.unlink()
+                prove_writable(self.path / sub)
             if self.metrics.exists() and not os.access(self.metrics, os.W_OK):
                 raise PermissionError(13, "metrics.jsonl is read-only")
         except OSError as e:
-            (self.path / "episodes" / ".write_test").unlink(missing_ok=True)
             why = (e.strerror or type(e).__name__) + (f": {e.filename}" if e.filename else "")
             raise WriteFailed(f"--logdir {self.path} is not writable ({why})") from None
 

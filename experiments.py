@@ -29,7 +29,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
@@ -122,9 +121,7 @@ def check_out(out, flag: str = "--out") -> Path:
     if path.is_dir():
         raise ValueError(f"{flag} {out} is a directory, not a file; give a file name")
     try:
-        with tempfile.NamedTemporaryFile(dir=parent, prefix=f".{path.name}.", suffix=".probe") as f:
-            f.write(b"0" * 4096)  # bytes, not an empty file: a full disk fails this
-            f.flush()
+        c2rl.prove_writable(parent)
     except OSError as e:
         raise ValueError(f"{flag} {out} cannot be written ({e.strerror or type(e).__name__})") from None
     return path
