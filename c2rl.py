@@ -1138,7 +1138,8 @@ class Run:
         self.replay = Replay(np.random.default_rng(cfg.seed), cfg.return_window)
         self.explore_rng = np.random.default_rng(cfg.seed + 1)
         self.return_range = ReturnRange()
-        self.train_intervals, self.eval_intervals = Intervals(cfg.train_every), Intervals(cfg.eval_every)
+        self.train_intervals = Intervals(cfg.train_every)
+        self.eval_intervals = Intervals(cfg.eval_every)
         self.counters = {"env_steps": 0, "episodes": 0, "evals": 0}
 
 
@@ -1419,16 +1420,18 @@ def main(argv=None) -> int:
         except (BadInput, WriteFailed, NonFiniteLoss) as e:  # one line, the run's files intact
             print(f"c2rl: error: {e}", file=sys.stderr)
             return e.code
-        except (MemoryError, RuntimeError) as e:  # an allocation too large for this machine: one line
+        except (MemoryError, RuntimeError) as e:  # an allocation too large for this machine
             text = str(e).splitlines()[0] if str(e) else type(e).__name__
-            if not isinstance(e, MemoryError) and "alloc" not in text.lower() and "out of memory" not in text:
+            if not (isinstance(e, MemoryError) or "alloc" in text.lower()
+                    or "out of memory" in text):
                 raise
-            print(f"c2rl: error: out of memory ({text[:160]}); a smaller --batch-size or --seq-len fits",
-                  file=sys.stderr)
+            print(f"c2rl: error: out of memory ({text[:160]}); a smaller --batch-size or "
+                  f"--seq-len fits", file=sys.stderr)
             return 2
         except Interrupted as e:
             again = SIGNALS_RECEIVED[1:]
-            note = f" ({', '.join(again)} again while stopping: noted, the stop finished)" if again else ""
+            note = (f" ({', '.join(again)} again while stopping: noted, the stop finished)"
+                    if again else "")
             print(f"c2rl: interrupted by {e}{note}", file=sys.stderr)
             return 130
     if summary.get("already_finished"):
@@ -1936,7 +1939,7 @@ def open_book(asked: Config, run: Run, where: RunDirFlags, quiet: bool,
     had already finished comes back with book.done set and its directory unchanged. `asked` is the
     config train was given (its --precision, before make_run resolved it)."""
     cfg, device = run.cfg, run.device
-    rundir = RunDir(cfg, where)  # before anything is written: a bad directory leaves everything as it was
+    rundir = RunDir(cfg, where)  # before any write: a bad directory leaves everything as it was
     try:  # the lock is released however this ends (acquire() takes it below)
         warning = "" if quiet or device.type != "cpu" else threads_warning(torch.get_num_threads())
         update_s, step_s = measure_costs(run, cfg, device)
@@ -2247,7 +2250,7 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-# --- appendix: a shared machine --------------------------------------------------------------------
+# --- appendix: a shared machine -------------------------------------------------------------------
 
 def busy_cores(sample_s: float = 0.3) -> float | None:
     """Cores kept busy by other processes: the machine's non-idle share of CPU time over
