@@ -1521,6 +1521,8 @@ def resumed_config(given: dict, where: RunDirFlags) -> Config:
     RESUMABLE_CHANGES, and --precision auto, which means what the run resolved it to)."""
     if not where.resume:
         raise BadInput("--resume needs a run directory")
+    if (pid := lock_holder(Path(where.resume))) is not None:  # a run still starting has no checkpoint
+        raise in_use(where.resume, pid)
     ckpt = load_checkpoint(Path(where.resume))
     saved = ckpt["config"]
     if where.logdir and Path(where.logdir).resolve() != Path(where.resume).resolve():
@@ -1598,6 +1600,11 @@ def rows_and_last(data: bytes) -> tuple[int, str]:
 LOCK = ".lock"  # in every run directory: held (flock) by the one process writing it
 
 
+def in_use(path, pid: int) -> BadInput:
+    return BadInput(f"{path} is in use by another c2rl process (PID {pid}); one process writes a "
+                    f"run directory at a time")
+
+
 def lock_holder(path: Path) -> int | None:
     """The PID holding a run directory's lock, or None when no process holds it (read-only: a
     directory without a lock file is left without one)."""
@@ -1642,7 +1649,7 @@ class RunDir:
         self.record = {"run_id": os.urandom(8).hex(), "metrics_bytes": 0, "metrics_rows": 0,
                        "metrics_last": "", "wall_s": 0.0, "finished": False}
         if self.path.is_dir() and (pid := lock_holder(self.path)) is not None:
-            raise self._in_use(pid)
+            raise in_use(self.path, pid)
         self.ckpt = None
         if self.resume:
             self._read_checkpoint()
@@ -1703,15 +1710,11 @@ class RunDir:
             self.lock.seek(0)
             pid = self.lock.read().strip() or "?"
             self.release()
-            raise self._in_use(pid) from None
+            raise in_use(self.path, pid) from None
         self.lock.seek(0)
         self.lock.truncate()
         self.lock.write(str(os.getpid()))
         self.lock.flush()
-
-    def _in_use(self, pid) -> BadInput:
-        return BadInput(f"{self.path} is in use by another c2rl process (PID {pid}); one process "
-                          f"writes a run directory at a time")
 
     def release(self):
         if self.lock is not None:

@@ -1380,9 +1380,9 @@ def test_cli_unknown_task_names_valid_tasks_without_traceback():
 
 def test_the_first_line_names_the_auto_preset_the_precision_and_why(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(c2rl, "cpu_has_bf16_units", lambda: False)
-    argv = ["--task", "cartpole_swingup", "--steps", "200", "--prefill", "200", "--time-limit", "200",
-            "--eval-episodes", "1", "--batch-size", "2", "--seq-len", "8", "--threads", "2",
-            "--logdir", str(tmp_path / "run")]
+    argv = ["--task", "cartpole_swingup", "--steps", "80", "--prefill", "80", "--time-limit", "80",
+            "--eval-episodes", "1", "--batch-size", "2", "--seq-len", "8", "--train-steps", "1",
+            "--threads", "2", "--logdir", str(tmp_path / "run")]  # the cpu preset's model, briefly
     assert c2rl.main(argv) == 0
     first = capsys.readouterr().out.splitlines()[0]
     assert "preset cpu (auto: no CUDA device; --preset paper for the paper's sizes)" in first
@@ -1465,26 +1465,25 @@ def test_provenance_outside_a_git_checkout_says_so(monkeypatch):
     assert info["commit"] is None and info["local_changes"] is None and info["precision"] == "fp32"
 
 
-def test_run_killed_with_sigkill_resumes_to_the_same_metrics_as_an_uninterrupted_run(tmp_path):
-    common = ["--preset", "tiny", "--steps", 1200, "--eval-every", 300, "--threads", 1, "--deterministic"]
-    ref = tmp_path / "ref"
-    assert c2rl_cli(*common, "--logdir", ref).returncode == 0
+def test_run_killed_with_sigkill_resumes_to_the_same_metrics_as_an_uninterrupted_run(tmp_path, uninterrupted):
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), *map(str, common), "--logdir", str(run)],
+    argv = ["--preset", "tiny", "--logdir", run, "--steps", "600", "--train-steps", "20", "--eval-every", "200",
+            "--deterministic", "--threads", "1"]  # INTERRUPT_RUN, in a process of its own
+    proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), *map(str, argv)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while time.time() < deadline:  # kill once it is past the second checkpoint, mid-run
+    while time.time() < deadline:  # kill once it is past its second checkpoint, mid-run
         rows = read_metrics(run) if (run / "metrics.jsonl").exists() else []
-        if any(r.get("env_steps", 0) >= 500 for r in rows):
+        if any(r.get("env_steps", 0) >= 300 for r in rows):
             break
-        time.sleep(0.05)
+        time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    r = c2rl_cli("--resume", run, "--threads", 1)
-    assert r.returncode == 0, r.stderr
+    assert proc.wait() == -signal.SIGKILL  # killed, not finished
+    assert c2rl.load_checkpoint(run)["counters"]["env_steps"] < 600
+    assert c2rl.main(["--resume", str(run)]) == 0
     rows = rows_without_wall(run)
-    assert rows == rows_without_wall(ref)  # nothing duplicated, nothing missing, same numbers
-    assert max(r["env_steps"] for r in rows) == 1200
+    assert rows == uninterrupted  # nothing duplicated, nothing missing, the same numbers as in this process
+    assert max(r["env_steps"] for r in rows) == 600
     for _, path in c2rl.episode_files(run / "episodes"):
         with np.load(path) as ep:
             assert ep["obs"].shape[0] == ep["reward"].shape[0]
@@ -1519,7 +1518,7 @@ def test_run_finished_run_resumed_again_changes_nothing(tmp_path):
     logdir = str(tmp_path / "run")
     train(cfg, logdir)
     before = dir_snapshot(logdir)
-    assert c2rl_cli("--resume", logdir).returncode == 0
+    assert c2rl.main(["--resume", logdir]) == 0
     assert dir_snapshot(logdir) == before
 
 
@@ -1533,28 +1532,24 @@ def test_run_non_finite_loss_keeps_the_last_good_checkpoint(tmp_path, monkeypatc
     assert all(torch.isfinite(v).all() for v in ckpt["agent"].values() if v.is_floating_point())
 
 
-def test_run_bad_resume_inputs_exit_2_and_overwrite_nothing(tmp_path):
-    assert c2rl_cli("--resume", tmp_path / "nothing").returncode == 2
+def test_run_bad_resume_inputs_exit_2_and_overwrite_nothing(tmp_path, capsys):
+    main_fails(["--resume", tmp_path / "nothing"], capsys, "nothing")
     cfg = tiny_cfg(tmp_path, steps=200)
     logdir = str(tmp_path / "run")
     train(cfg, logdir)
     d = Path(logdir)
     before = dir_snapshot(d)
-    for args, message in [(["--resume", d, "--beta", 0.5], "beta"),  # disagrees with the checkpoint
-                          (["--preset", "tiny", "--logdir", d], "already holds a run")]:  # would overwrite
-        r = c2rl_cli(*args)
-        assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    main_fails(["--resume", d, "--beta", 0.5], capsys, "beta")  # disagrees with the checkpoint
+    main_fails(["--preset", "tiny", "--logdir", d], capsys, "already holds a run")  # would overwrite
     assert dir_snapshot(d) == before
     (d / "checkpoints" / "latest.pt").write_bytes(b"corrupt")
-    r = c2rl_cli("--resume", d)
-    assert r.returncode == 2 and "unreadable" in r.stderr and "Traceback" not in r.stderr
+    main_fails(["--resume", d], capsys, "unreadable")
     assert (d / "checkpoints" / "latest.pt").read_bytes() == b"corrupt"
 
 
-def test_run_unwritable_logdir_exits_2(tmp_path):
+def test_run_unwritable_logdir_exits_2(tmp_path, capsys):
     (tmp_path / "file").write_text("")
-    r = c2rl_cli("--preset", "tiny", "--logdir", tmp_path / "file" / "run")
-    assert r.returncode == 2 and "not writable" in r.stderr and "Traceback" not in r.stderr
+    main_fails(["--preset", "tiny", "--logdir", tmp_path / "file" / "run"], capsys, "not writable")
 
 
 def sigint_on_call(monkeypatch, name, when, only=lambda *a, **k: True):
@@ -1588,16 +1583,17 @@ def uninterrupted(tmp_path_factory):
 
 
 @pytest.mark.parametrize("where", ["training phase", "evaluation"])
-def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, tmp_path, monkeypatch, uninterrupted):
+def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, tmp_path, monkeypatch, uninterrupted,
+                                                                        request):
     cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
     logdir = str(tmp_path / "run")
-    if where == "training phase":  # in the middle of the phase that ends at env step 300
-        sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
+    if where == "training phase":  # in the middle of the last phase
+        request.getfixturevalue("interrupted_run")
     else:  # during the evaluation at env step 400
         sigint_on_call(monkeypatch, "step_draws", 2 * 50 + 7)  # 50 acting steps an evaluation: mid-way through the third
-    with pytest.raises(c2rl.Interrupted):
-        train(cfg, logdir)
-    monkeypatch.undo()
+        with pytest.raises(c2rl.Interrupted):
+            train(cfg, logdir)
+        monkeypatch.undo()
     wall_before = max(r.get("wall_s", 0) for r in read_metrics(logdir))
     train(cfg, logdir, resume=True)
     assert rows_without_wall(logdir) == uninterrupted  # nothing lost, nothing twice, same numbers
@@ -1608,18 +1604,24 @@ def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, t
     assert steps["losses/sscl"] == [r["env_steps"] for r in uninterrupted if "loss_sscl" in r]  # each step once
 
 
-@pytest.fixture
-def interrupted_run(tmp_path, monkeypatch):
-    """A tiny run stopped by SIGINT mid-phase: it has rows and an episode after its checkpoint."""
-    cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
-    logdir = str(tmp_path / "run")
-    sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
-    with pytest.raises(c2rl.Interrupted):
-        train(cfg, logdir)
-    monkeypatch.undo()
-    d = Path(logdir)
+@pytest.fixture(scope="module")
+def interrupted_once(tmp_path_factory):
+    """A tiny run stopped by SIGINT in the middle of its last training phase (the one after env
+    step 600), made once: it has rows and an episode after its checkpoint (at 500), and a resume
+    has one phase to redo. Nothing in a run directory names the directory: a copy is the run."""
+    d = tmp_path_factory.mktemp("interrupted") / "run"
+    with pytest.MonkeyPatch.context() as mp:
+        sigint_on_call(mp, "train_batch", 5 * INTERRUPT_RUN["train_steps"] + 7)  # in the last phase's
+        with pytest.raises(c2rl.Interrupted):
+            train(tiny_cfg(d.parent, **INTERRUPT_RUN), d)
     assert d.joinpath("metrics.jsonl").stat().st_size > c2rl.load_checkpoint(d)["counters"]["metrics_bytes"]
     return d
+
+
+@pytest.fixture
+def interrupted_run(tmp_path, interrupted_once):
+    """A test's own copy of the interrupted run, at tmp_path/run."""
+    return Path(shutil.copytree(interrupted_once, tmp_path / "run", symlinks=True))
 
 
 def run_files(d: Path) -> dict:
@@ -1633,10 +1635,12 @@ def episode_index(name: str) -> int:
 
 
 @pytest.mark.parametrize("where", ["episode boundary", "training phase", "evaluation"])
-def test_a_resume_sets_aside_exactly_what_was_written_after_the_checkpoint(where, tmp_path, monkeypatch):
+def test_a_resume_sets_aside_exactly_what_was_written_after_the_checkpoint(where, tmp_path, monkeypatch, request):
     cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
     logdir = str(tmp_path / "run")
-    if where == "episode boundary":  # the 4th episode's file is written, its row and checkpoint are not
+    if where == "training phase":
+        request.getfixturevalue("interrupted_run")
+    elif where == "episode boundary":  # the 4th episode's file is written, its row and checkpoint are not
         real, saved = c2rl.save_episode, []
 
         def save_then_stop(directory, index, episode):
@@ -1645,13 +1649,12 @@ def test_a_resume_sets_aside_exactly_what_was_written_after_the_checkpoint(where
             if len(saved) == 4:
                 os.kill(os.getpid(), signal.SIGINT)
         monkeypatch.setattr(c2rl, "save_episode", save_then_stop)
-    elif where == "training phase":
-        sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
-    else:  # mid-way through the third evaluation (50 acting steps each)
+    elif where == "evaluation":  # mid-way through the third evaluation (50 acting steps each)
         sigint_on_call(monkeypatch, "step_draws", 2 * 50 + 7)
-    with pytest.raises(c2rl.Interrupted):
-        train(cfg, logdir)
-    monkeypatch.undo()
+    if where != "training phase":
+        with pytest.raises(c2rl.Interrupted):
+            train(cfg, logdir)
+        monkeypatch.undo()
     d = Path(logdir)
     counters = c2rl.load_checkpoint(d)["counters"]
     before, cut = run_files(d), counters["metrics_bytes"]
@@ -1871,7 +1874,7 @@ def test_run_logdir_that_is_a_file_says_so_and_advises_no_resume(tmp_path, capsy
     assert "--resume" not in err and (tmp_path / "file").read_text() == "mine"
 
 
-def test_run_directory_has_one_writer_and_names_the_pid_that_holds_it(tmp_path):
+def test_run_directory_has_one_writer_and_names_the_pid_that_holds_it(tmp_path, capsys):
     run = tmp_path / "run"
     first = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--steps", "1500",
                               "--threads", "1", "--logdir", str(run)], stdout=subprocess.DEVNULL,
@@ -1882,13 +1885,26 @@ def test_run_directory_has_one_writer_and_names_the_pid_that_holds_it(tmp_path):
     assert c2rl.lock_holder(run) == first.pid
     assert experiments.run_status(run) == "running"
     for argv in (["--resume", run], ["--preset", "tiny", "--logdir", run]):
-        r = c2rl_cli(*argv, "--threads", 1)
-        assert r.returncode == 2 and f"PID {first.pid}" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    assert first.wait(timeout=300) == 0, first.stderr.read()
+        main_fails([*argv, "--threads", 1], capsys, f"PID {first.pid}")
+    assert first.poll() is None  # still running: it held the lock throughout
+    first.send_signal(signal.SIGTERM)
+    _, err = first.communicate(timeout=120)
+    assert first.returncode == 130 and "SIGTERM" in err and "Traceback" not in err, err
     assert c2rl.lock_holder(run) is None  # the kernel drops the lock with the process
     steps = [(r["env_steps"], tuple(sorted(r))) for r in read_metrics(run)]
     assert len(steps) == len(set(steps))  # no row written twice
     assert len(list(run.glob("events.out.tfevents.*"))) == 1
+
+
+def test_resuming_a_run_still_starting_names_the_pid_that_holds_it(tmp_path, capsys):
+    run = tmp_path / "run"  # locked by a process that has not yet written its first checkpoint
+    run.mkdir()
+    (run / c2rl.LOCK).write_text("4242")
+    import fcntl
+    with open(run / c2rl.LOCK) as holder:
+        fcntl.flock(holder, fcntl.LOCK_EX | fcntl.LOCK_NB)  # another open file: this process sees it held
+        main_fails(["--resume", run], capsys, "in use by another c2rl process (PID 4242)")
+    assert sorted(p.name for p in run.iterdir()) == [c2rl.LOCK]
 
 
 def test_run_a_full_disk_is_one_line_and_the_run_resumes_to_the_same_metrics(tmp_path, monkeypatch, capsys, uninterrupted):
@@ -2156,17 +2172,16 @@ def test_natural_a_video_dir_with_one_split_says_which_is_missing(tmp_path):
 
 
 @pytest.mark.parametrize("setup", ["missing", "empty", "corrupt"])
-def test_cli_bad_video_dir_exits_2_and_writes_no_run(tmp_path, setup):
+def test_cli_bad_video_dir_exits_2_and_writes_no_run(tmp_path, setup, capsys):
     d = tmp_path / "videos"
     if setup != "missing":
         d.mkdir()
     if setup == "corrupt":
         (d / "x.mp4").write_bytes(b"\x00" * 100)
     run = tmp_path / "run"
-    r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--background", "natural",
-                        "--video-dir", str(d), "--logdir", str(run)], capture_output=True, text=True)
-    assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert "error" in r.stderr.strip().splitlines()[-1]
+    err = main_fails(["--preset", "tiny", "--background", "natural", "--video-dir", d, "--logdir", run], capsys,
+                     "error: ")
+    assert str(d) in err  # the directory named, whether the parser or the video loader refused it
     assert not run.exists()
 
 
