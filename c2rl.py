@@ -1383,6 +1383,36 @@ class Interrupted(KeyboardInterrupt):
     """SIGINT or SIGTERM, named; a run stops at its last checkpoint and says how to continue it."""
 
 
+class ConsoleClosed(Interrupted):
+    """The reader of the console's pipe left (`c2rl.py | head`): the stop a SIGPIPE would be."""
+
+
+def closed_consoles() -> list[str]:
+    """"stdout"/"stderr" for each whose pipe has lost its reader (poll reports POLLERR), each then
+    pointed at /dev/null so that no later write or flush fails again."""
+    import select
+    closed = []
+    for name in ("stdout", "stderr"):
+        try:
+            fd = getattr(sys, name).fileno()
+            poll = select.poll()
+            poll.register(fd, select.POLLOUT)
+            if any(events & select.POLLERR for _, events in poll.poll(0)):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), fd)
+                closed.append(name)
+        except (AttributeError, OSError, ValueError):  # no file descriptor (a test's capture)
+            pass
+    return closed
+
+
+def say(text: str, file=None):
+    """print, to a console that may have closed (then the words are dropped)."""
+    try:
+        print(text, file=file or sys.stdout, flush=True)
+    except BrokenPipeError:
+        closed_consoles()
+
+
 SIGNALS_RECEIVED = []  # names, in order: a write that failed because a signal stopped a child
 
 
@@ -1418,27 +1448,27 @@ def main(argv=None) -> int:
             note = f" (auto: {auto_preset(cfg.device)[1]})" if auto else ""
             summary = train(cfg, where, preset_note=note)
         except (BadInput, WriteFailed, NonFiniteLoss) as e:  # one line, the run's files intact
-            print(f"c2rl: error: {e}", file=sys.stderr)
+            say(f"c2rl: error: {e}", sys.stderr)
             return e.code
         except (MemoryError, RuntimeError) as e:  # an allocation too large for this machine
             text = str(e).splitlines()[0] if str(e) else type(e).__name__
             if not (isinstance(e, MemoryError) or "alloc" in text.lower()
                     or "out of memory" in text):
                 raise
-            print(f"c2rl: error: out of memory ({text[:160]}); a smaller --batch-size or "
-                  f"--seq-len fits", file=sys.stderr)
+            say(f"c2rl: error: out of memory ({text[:160]}); a smaller --batch-size or "
+                f"--seq-len fits", sys.stderr)
             return 2
         except Interrupted as e:
             again = SIGNALS_RECEIVED[1:]
             note = (f" ({', '.join(again)} again while stopping: noted, the stop finished)"
                     if again else "")
-            print(f"c2rl: interrupted by {e}{note}", file=sys.stderr)
+            say(f"c2rl: interrupted by {e}{note}", sys.stderr)
             return 130
     if summary.get("already_finished"):
-        print(f"c2rl: {summary['logdir']} already finished its {summary['env_steps']} env steps")
+        say(f"c2rl: {summary['logdir']} already finished its {summary['env_steps']} env steps")
         return 0
-    print(f"c2rl: done | eval_return {summary['eval_return']:.1f} | {summary['env_steps']} env "
-          f"steps | {summary['seconds'] / 60:.1f} min | {summary['logdir']}")
+    say(f"c2rl: done | eval_return {summary['eval_return']:.1f} | {summary['env_steps']} env "
+        f"steps | {summary['seconds'] / 60:.1f} min | {summary['logdir']}")
     return 0
 
 
@@ -2001,12 +2031,13 @@ class Bookkeeping:
         self.log = Logger(self.rundir.path, self.quiet, cfg)
         eta = eta_seconds(cfg, counters["env_steps"], counters["evals"], update_s, step_s)
         resuming = f"resuming at {counters['env_steps']} of " if self.resumed else ""
-        if not self.quiet:
-            print(f"c2rl: task {cfg.task} | method {cfg.method} | device {run.device} | "
-                  f"{what_ran} | {resuming}{cfg.steps} env steps | update {update_s:.2f} s | "
-                  f"acting step {1000 * step_s:.1f} ms | ETA {eta / 3600:.1f} h | "
-                  f"logdir {self.rundir.path}" + (f" | {warning}" if warning else ""))
         self.progress = Progress(cfg, counters["env_steps"], update_s, step_s, self.quiet)
+        if not self.quiet:
+            self.progress.write(
+                f"c2rl: task {cfg.task} | method {cfg.method} | device {run.device} | "
+                f"{what_ran} | {resuming}{cfg.steps} env steps | update {update_s:.2f} s | "
+                f"acting step {1000 * step_s:.1f} ms | ETA {eta / 3600:.1f} h | "
+                f"logdir {self.rundir.path}" + (f" | {warning}" if warning else ""))
 
     def __enter__(self):
         self.wall0, self.t0 = self.rundir.record["wall_s"], time.perf_counter()
@@ -2173,15 +2204,24 @@ def eta_seconds(cfg: Config, env_steps: int, evals_done: int, update_s: float,
 
 
 class Progress:
-    """tqdm bar over env steps whose ETA comes from measured costs: seconds per update and per
-    acting step (first the startup measurement, then the run's own running averages)."""
+    """The console: printed lines and a tqdm bar over env steps whose ETA comes from measured
+    costs, seconds per update and per acting step (first the startup measurement, then the run's
+    own running averages). A console whose reader left stops the run (ConsoleClosed)."""
 
     def __init__(self, cfg: Config, done: int, update_s: float, step_s: float, quiet: bool):
         from tqdm import tqdm
         self.cfg, self.update_s, self.step_s = cfg, update_s, step_s
-        self.bar = tqdm(total=cfg.steps, initial=done, unit="step", disable=quiet,
-                        dynamic_ncols=True,
-                        bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+        self.bar = self._console(
+            tqdm, total=cfg.steps, initial=done, unit="step", disable=quiet, dynamic_ncols=True,
+            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+
+    @staticmethod
+    def _console(write, *args, **kw):
+        try:
+            return write(*args, **kw)
+        except BrokenPipeError:
+            raise ConsoleClosed(f"a closed {' and '.join(closed_consoles()) or 'console'} "
+                                f"(Broken pipe)") from None
 
     def eta(self, env_steps: int, evals_done: int) -> float:
         return eta_seconds(self.cfg, env_steps, evals_done, self.update_s, self.step_s)
@@ -2193,16 +2233,20 @@ class Progress:
             self.step_s = 0.8 * self.step_s + 0.2 * step_s
 
     def show(self, n: int, env_steps: int, evals_done: int, ret: float):
-        self.bar.update(n)
         left = self.eta(env_steps, evals_done)
         hms = f"{int(left // 3600)}:{int(left % 3600 // 60):02d}:{int(left % 60):02d}"
-        self.bar.set_postfix_str(f"ETA {hms}, ret {ret:.1f}")
+        self._console(self.bar.update, n)
+        self._console(self.bar.set_postfix_str, f"ETA {hms}, ret {ret:.1f}")
 
     def write(self, text: str):
-        self.bar.write(text)
+        self._console(self.bar.write, text)
+        self._console(sys.stdout.flush)  # a closed pipe shows here, not at some later write
 
     def close(self):
-        self.bar.close()
+        try:
+            self.bar.close()
+        except BrokenPipeError:  # already stopping; the closed console was noted
+            closed_consoles()
 
 
 def measure_costs(run: Run, cfg: Config, device) -> tuple[float, float]:

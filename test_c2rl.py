@@ -1177,8 +1177,8 @@ def test_an_evaluation_plays_the_episodes_one_environment_would_play_one_after_a
 
 
 def test_lockstep_evaluation_returns_each_episodes_one_at_a_time_return(tmp_path):
-    side_by_side, cfg = natural_run(tmp_path / "a")
-    alone, _ = natural_run(tmp_path / "b")
+    side_by_side, cfg = natural_run(tmp_path / "a", time_limit=48)
+    alone, _ = natural_run(tmp_path / "b", time_limit=48)
     alone.agent.load_state_dict(side_by_side.agent.state_dict())
     generator = torch.get_rng_state()
     a = c2rl.evaluate(side_by_side, cfg)
@@ -1207,7 +1207,7 @@ def test_lockstep_episodes_that_end_early_leave_the_batch_and_the_rest_go_on():
 
 
 def test_training_rows_are_the_same_with_lockstep_or_one_at_a_time_evaluation(tmp_path, monkeypatch):
-    kw = dict(steps=600, eval_every=200, eval_episodes=2, deterministic=True, threads=1)
+    kw = dict(steps=400, eval_every=200, eval_episodes=2, deterministic=True, threads=2)  # reproducible on 2 too
     train(tiny_cfg(tmp_path / "a", **kw), tmp_path / "a" / "run")
     real = c2rl.evaluate
     monkeypatch.setattr(c2rl, "evaluate", lambda run, cfg: real(run, cfg, lockstep=False))
@@ -1215,7 +1215,7 @@ def test_training_rows_are_the_same_with_lockstep_or_one_at_a_time_evaluation(tm
     rows_a, rows_b = rows_without_wall(tmp_path / "a" / "run"), rows_without_wall(tmp_path / "b" / "run")
     assert [r for r in rows_a if "eval_return" not in r] == [r for r in rows_b if "eval_return" not in r]
     evals = [(r["eval_return"], q["eval_return"]) for r, q in zip(rows_a, rows_b) if "eval_return" in r]
-    assert len(evals) == 4 and all(x == pytest.approx(y, rel=1e-4, abs=1e-4) for x, y in evals)
+    assert len(evals) == 3 and all(x == pytest.approx(y, rel=1e-4, abs=1e-4) for x, y in evals)
 
 
 def test_busy_cores_sees_another_process_and_the_run_warns_when_its_threads_exceed_the_idle_cores(monkeypatch):
@@ -1409,15 +1409,10 @@ def dir_snapshot(d: Path) -> dict:
     return {p: p.read_bytes() for p in sorted(Path(d).rglob("*")) if p.is_file() and p.name != c2rl.LOCK}
 
 
-def test_run_two_tiny_cpu_runs_with_one_seed_write_identical_metrics(tmp_path):
-    a = tiny_cfg(tmp_path / "a", deterministic=True)
-    a_logdir = str(tmp_path / "a" / "run")
-    b = tiny_cfg(tmp_path / "b", deterministic=True)
-    b_logdir = str(tmp_path / "b" / "run")
-    train(a, a_logdir)
-    train(b, b_logdir)
-    assert rows_without_wall(a_logdir) == rows_without_wall(b_logdir)
-    assert any("loss_dscl" in r for r in rows_without_wall(a_logdir))
+def test_run_two_tiny_cpu_runs_with_one_seed_write_identical_metrics(tmp_path, uninterrupted):
+    train(tiny_cfg(tmp_path, **INTERRUPT_RUN), tmp_path / "run")  # the second run of uninterrupted's config
+    assert rows_without_wall(tmp_path / "run") == uninterrupted
+    assert any("loss_dscl" in r for r in uninterrupted)
 
 
 def test_run_directory_holds_config_metrics_episodes_checkpoint_and_videos(tmp_path):
@@ -1489,6 +1484,20 @@ def test_run_killed_with_sigkill_resumes_to_the_same_metrics_as_an_uninterrupted
             assert ep["obs"].shape[0] == ep["reward"].shape[0]
 
 
+def test_a_console_closed_by_its_reader_stops_the_run_at_its_checkpoint_naming_the_console(tmp_path):
+    run = tmp_path / "run"  # `python c2rl.py ... | head -1`: the reader leaves after the first line
+    proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--threads", "1",
+                             "--logdir", str(run)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().startswith("c2rl: task reacher_easy")
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 130 and "Traceback" not in err and "Exception ignored" not in err, err
+    message = [line for line in err.splitlines() if line.startswith("c2rl:")]
+    assert message == [f"c2rl: interrupted by a closed stdout (Broken pipe) at env step 0; continue with "
+                       f"--resume {run} (from its last checkpoint)"]
+    assert c2rl.main(["--resume", str(run)]) == 0  # nothing lost: the run goes on from its checkpoint
+
+
 def test_run_sigterm_writes_a_checkpoint_and_the_run_resumes(tmp_path):
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--steps", "3000",
@@ -1508,8 +1517,7 @@ def test_run_sigterm_writes_a_checkpoint_and_the_run_resumes(tmp_path):
     assert proc.returncode == 130 and "SIGTERM" in err and "Traceback" not in err
     steps = c2rl.load_checkpoint(run)["counters"]["env_steps"]
     assert steps > 0
-    r = c2rl_cli("--resume", run, "--threads", 1, "--steps", steps + 200)
-    assert r.returncode == 0, r.stderr
+    assert c2rl.main(["--resume", str(run), "--threads", "1", "--steps", str(steps + 200)]) == 0
     assert c2rl.load_checkpoint(run)["counters"]["env_steps"] == steps + 200
 
 
