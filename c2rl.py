@@ -904,6 +904,27 @@ class _QuietAbsl(logging.Filter):
 logging.getLogger("absl").addFilter(_QuietAbsl())
 
 
+@contextlib.contextmanager
+def signals_held():
+    """SIGINT and SIGTERM held back while MuJoCo builds a native object, then raised again: a stop
+    inside a constructor would leave a half-built object whose __del__ fails at exit. (Python's
+    handlers, not the thread's signal mask: MuJoCo renders on a thread of its own.)"""
+    held = []
+    try:
+        before = {sig: signal.signal(sig, lambda sig, frame: held.append(sig))
+                  for sig in (signal.SIGINT, signal.SIGTERM)}
+    except ValueError:  # not the main thread: no handlers to swap
+        yield
+        return
+    try:
+        yield
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+        for sig in held:
+            signal.raise_signal(sig)
+
+
 class DMCEnv:
     """dm_control task from pixels: uint8 [size, size, 3] frames, action repeat, time limit."""
 
@@ -912,7 +933,8 @@ class DMCEnv:
         """background: a natural_bg.VideoSource (natural DMC) or None (standard)."""
         from dm_control import suite
         domain, name = task_parts(task)
-        self.env = suite.load(domain, name, task_kwargs={"random": seed})
+        with signals_held():
+            self.env = suite.load(domain, name, task_kwargs={"random": seed})
         self.repeat, self.size, self.camera = action_repeat, size, camera
         self.max_steps = time_limit // action_repeat  # agent steps per episode
         spec = self.env.action_spec()
@@ -938,7 +960,9 @@ class DMCEnv:
     def render(self) -> np.ndarray:
         if self._camera is None:  # one Camera for the run: physics.render builds one per frame
             from dm_control.mujoco.engine import Camera
-            self._camera = Camera(self.env.physics, self.size, self.size, camera_id=self.camera)
+            with signals_held():  # its first use builds the GL and MuJoCo render contexts
+                self._camera = Camera(self.env.physics, self.size, self.size,
+                                      camera_id=self.camera)
         frame = np.ascontiguousarray(self._camera.render())  # MuJoCo's frame is a flipped view
         if self.background is not None:
             import natural_bg

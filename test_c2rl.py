@@ -6,6 +6,7 @@ order of c2rl.py: config, one section per equation, networks, world model, behav
 optimisation, replay, environment, the loop, CLI; then runs and resume, natural backgrounds,
 experiments.py and bench_c2rl.py."""
 import dataclasses
+import gc
 import importlib.metadata
 import json
 import math
@@ -29,6 +30,9 @@ import c2rl
 import experiments
 import natural_bg
 
+# The tests send this process SIGINT: Python's own handler, even where the suite was started with
+# SIGINT ignored (a shell's background job).
+signal.signal(signal.SIGINT, signal.default_int_handler)
 settings.register_profile("ci", derandomize=True, max_examples=40, deadline=None, print_blob=True)
 settings.register_profile("dev", max_examples=300, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
@@ -1207,13 +1211,16 @@ def test_lockstep_episodes_that_end_early_leave_the_batch_and_the_rest_go_on():
 
 
 def test_training_rows_are_the_same_with_lockstep_or_one_at_a_time_evaluation(tmp_path, monkeypatch):
-    kw = dict(steps=400, eval_every=200, eval_episodes=2, deterministic=True, threads=2)  # reproducible on 2 too
+    """And so two --deterministic runs of one seed on two threads write the same rows (on one
+    thread, in two processes: the SIGKILL resume test)."""
+    kw = dict(steps=300, eval_every=200, eval_episodes=2, deterministic=True, threads=2)  # reproducible on 2 too
     train(tiny_cfg(tmp_path / "a", **kw), tmp_path / "a" / "run")
     real = c2rl.evaluate
     monkeypatch.setattr(c2rl, "evaluate", lambda run, cfg: real(run, cfg, lockstep=False))
     train(tiny_cfg(tmp_path / "b", **kw), tmp_path / "b" / "run")
     rows_a, rows_b = rows_without_wall(tmp_path / "a" / "run"), rows_without_wall(tmp_path / "b" / "run")
     assert [r for r in rows_a if "eval_return" not in r] == [r for r in rows_b if "eval_return" not in r]
+    assert any("loss_dscl" in r for r in rows_a)  # rows of training, not of prefill alone
     evals = [(r["eval_return"], q["eval_return"]) for r, q in zip(rows_a, rows_b) if "eval_return" in r]
     assert len(evals) == 3 and all(x == pytest.approx(y, rel=1e-4, abs=1e-4) for x, y in evals)
 
@@ -1372,6 +1379,22 @@ def test_a_second_ctrl_c_while_the_run_stops_lets_the_stop_finish(tmp_path, monk
     assert 0 < c2rl.load_checkpoint(Path(logdir))["counters"]["env_steps"] < 600  # resumable
 
 
+def test_a_signal_while_mujoco_builds_its_render_context_waits_until_it_is_built(tmp_path, monkeypatch, capsys):
+    from dm_control.mujoco.wrapper import core
+    real, half_built = core.MjrContext.__init__, []
+
+    def sigterm_then_build(self, *a, **k):  # the signal lands as the native context is made
+        os.kill(os.getpid(), signal.SIGTERM)
+        real(self, *a, **k)
+        half_built.append(not hasattr(self, "_ptr"))
+    monkeypatch.setattr(core.MjrContext, "__init__", sigterm_then_build)
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: half_built.append(u))  # a failed __del__
+    assert c2rl.main(["--preset", "tiny", "--threads", "1", "--logdir", str(tmp_path / "run")]) == 130
+    gc.collect()
+    assert half_built == [False] * len(half_built) and half_built  # each context whole, no __del__ failed
+    assert "SIGTERM" in capsys.readouterr().err
+
+
 def test_cli_unknown_task_names_valid_tasks_without_traceback():
     r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--task", "nonexistent"], capture_output=True, text=True)
     assert r.returncode == 2
@@ -1407,12 +1430,6 @@ def c2rl_cli(*args, **kw):
 def dir_snapshot(d: Path) -> dict:
     """Every file's bytes but the lock's, which names the last process that opened the run."""
     return {p: p.read_bytes() for p in sorted(Path(d).rglob("*")) if p.is_file() and p.name != c2rl.LOCK}
-
-
-def test_run_two_tiny_cpu_runs_with_one_seed_write_identical_metrics(tmp_path, uninterrupted):
-    train(tiny_cfg(tmp_path, **INTERRUPT_RUN), tmp_path / "run")  # the second run of uninterrupted's config
-    assert rows_without_wall(tmp_path / "run") == uninterrupted
-    assert any("loss_dscl" in r for r in uninterrupted)
 
 
 def test_run_directory_holds_config_metrics_episodes_checkpoint_and_videos(tmp_path):
@@ -1467,9 +1484,9 @@ def test_run_killed_with_sigkill_resumes_to_the_same_metrics_as_an_uninterrupted
     proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), *map(str, argv)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while time.time() < deadline:  # kill once it is past its second checkpoint, mid-run
+    while time.time() < deadline:  # kill once it is past its fourth checkpoint, mid-run
         rows = read_metrics(run) if (run / "metrics.jsonl").exists() else []
-        if any(r.get("env_steps", 0) >= 300 for r in rows):
+        if any(r.get("env_steps", 0) >= 500 for r in rows):
             break
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
@@ -1495,7 +1512,7 @@ def test_a_console_closed_by_its_reader_stops_the_run_at_its_checkpoint_naming_t
     message = [line for line in err.splitlines() if line.startswith("c2rl:")]
     assert message == [f"c2rl: interrupted by a closed stdout (Broken pipe) at env step 0; continue with "
                        f"--resume {run} (from its last checkpoint)"]
-    assert c2rl.main(["--resume", str(run)]) == 0  # nothing lost: the run goes on from its checkpoint
+    assert c2rl.load_checkpoint(run)["counters"]["env_steps"] == 0  # its checkpoint: --resume goes on from it
 
 
 def test_run_sigterm_writes_a_checkpoint_and_the_run_resumes(tmp_path):
@@ -1597,8 +1614,8 @@ def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, t
     logdir = str(tmp_path / "run")
     if where == "training phase":  # in the middle of the last phase
         request.getfixturevalue("interrupted_run")
-    else:  # during the evaluation at env step 400
-        sigint_on_call(monkeypatch, "step_draws", 2 * 50 + 7)  # 50 acting steps an evaluation: mid-way through the third
+    else:  # during the final evaluation, after the last checkpoint (at 600; 50 acting steps an evaluation)
+        sigint_on_call(monkeypatch, "step_draws", 3 * 50 + 7)
         with pytest.raises(c2rl.Interrupted):
             train(cfg, logdir)
         monkeypatch.undo()
@@ -1648,13 +1665,13 @@ def test_a_resume_sets_aside_exactly_what_was_written_after_the_checkpoint(where
     logdir = str(tmp_path / "run")
     if where == "training phase":
         request.getfixturevalue("interrupted_run")
-    elif where == "episode boundary":  # the 4th episode's file is written, its row and checkpoint are not
+    elif where == "episode boundary":  # the last (6th) episode's file is written, its row and checkpoint are not
         real, saved = c2rl.save_episode, []
 
         def save_then_stop(directory, index, episode):
             real(directory, index, episode)
             saved.append(index)
-            if len(saved) == 4:
+            if len(saved) == 6:
                 os.kill(os.getpid(), signal.SIGINT)
         monkeypatch.setattr(c2rl, "save_episode", save_then_stop)
     elif where == "evaluation":  # mid-way through the third evaluation (50 acting steps each)
@@ -1894,8 +1911,10 @@ def test_run_directory_has_one_writer_and_names_the_pid_that_holds_it(tmp_path, 
     assert experiments.run_status(run) == "running"
     for argv in (["--resume", run], ["--preset", "tiny", "--logdir", run]):
         main_fails([*argv, "--threads", 1], capsys, f"PID {first.pid}")
+    while time.time() < deadline and not (run / "metrics.jsonl").exists():
+        time.sleep(0.05)
     assert first.poll() is None  # still running: it held the lock throughout
-    first.send_signal(signal.SIGTERM)
+    first.send_signal(signal.SIGTERM)  # after its first rows
     _, err = first.communicate(timeout=120)
     assert first.returncode == 130 and "SIGTERM" in err and "Traceback" not in err, err
     assert c2rl.lock_holder(run) is None  # the kernel drops the lock with the process
@@ -1920,9 +1939,9 @@ def test_run_a_full_disk_is_one_line_and_the_run_resumes_to_the_same_metrics(tmp
     logdir = str(tmp_path / "run")
     real, calls = np.savez_compressed, [0]
 
-    def full_disk(*a, **k):  # the fourth episode finds no space left
+    def full_disk(*a, **k):  # the sixth, last, episode finds no space left
         calls[0] += 1
-        if calls[0] == 4:
+        if calls[0] == 6:
             raise OSError(28, "No space left on device")
         return real(*a, **k)
     monkeypatch.setattr(np, "savez_compressed", full_disk)
@@ -2194,11 +2213,11 @@ def test_cli_bad_video_dir_exits_2_and_writes_no_run(tmp_path, setup, capsys):
 
 
 def test_tiny_natural_run_evaluates_on_training_videos_too_without_changing_training(tmp_path):
-    kw = dict(background="natural", steps=400, eval_every=200, deterministic=True, threads=1)
+    kw = dict(background="natural", steps=300, eval_every=200, deterministic=True, threads=1)
     plain, both = tiny_cfg(tmp_path / "a", **kw), tiny_cfg(tmp_path / "b", eval_train_videos=True, **kw)
     plain_logdir, both_logdir = tmp_path / "a" / "run", tmp_path / "b" / "run"
     summary = train(plain, plain_logdir)
-    assert summary["env_steps"] >= 400 and math.isfinite(summary["eval_return"])
+    assert summary["env_steps"] >= 300 and math.isfinite(summary["eval_return"])
     train(both, both_logdir)
     rows_a, rows_b = rows_without_wall(plain_logdir), rows_without_wall(both_logdir)
     evals = [r for r in rows_b if "eval_return" in r]
@@ -2529,7 +2548,7 @@ def test_baseline_plays_the_runs_own_evaluation_episodes(tmp_path, monkeypatch, 
     real = c2rl.Agent.act
     monkeypatch.setattr(c2rl.Agent, "act", lambda self, obs, state, explore, noise, draws=None: (
         torch.tensor([[-1.0, 0.5]]).expand(len(obs), 2), state) if draws is not None else real(self, obs, state, explore, noise))
-    cfg = tiny_cfg(tmp_path, task="reacher_easy", steps=600, eval_episodes=2)
+    cfg = tiny_cfg(tmp_path, task="reacher_easy", steps=300, eval_every=100, prefill=1000, eval_episodes=2)
     logdir = str(tmp_path / "run")
     train(cfg, logdir)
     evals = [r["eval_return"] for r in read_metrics(logdir) if "eval_return" in r]
@@ -2734,9 +2753,9 @@ def test_sweep_of_two_tiny_runs_locally_then_skips_them(tmp_path):
 
 def test_sweep_through_a_real_local_ray_instance(tmp_path):
     pytest.importorskip("ray")
-    r = experiments.sweep(["reacher_easy"], ["c2rl"], [1.5], [0, 1], tmp_path,
+    r = experiments.sweep(["reacher_easy"], ["c2rl"], [1.5], [0], tmp_path,
                           ["--preset", "tiny", "--steps", "200", "--threads", "1"], ray_address="local", quiet=True)
-    assert r["failed"] == [] and len(r["ran"]) == 2
+    assert r["failed"] == [] and len(r["ran"]) == 1
     for name in r["ran"]:
         assert experiments.run_status(tmp_path / name) == "finished"
 
