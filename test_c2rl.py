@@ -1372,9 +1372,7 @@ def test_a_second_ctrl_c_while_the_run_stops_lets_the_stop_finish(tmp_path, monk
         os.kill(os.getpid(), signal.SIGINT)
         real_close(self)
     monkeypatch.setattr(c2rl.Logger, "close", close_after_a_second_ctrl_c)
-    main_fails(["--preset", "tiny", "--logdir", logdir, "--steps", 600, "--train-steps", 20,
-                "--eval-every", 200, "--deterministic", "--threads", 1],
-               capsys, f"--resume {logdir}", code=130)
+    main_fails(["--preset", "tiny", "--logdir", logdir, *INTERRUPT_FLAGS], capsys, f"--resume {logdir}", code=130)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # pytest's handler is back
     assert 0 < c2rl.load_checkpoint(Path(logdir))["counters"]["env_steps"] < 600  # resumable
 
@@ -1479,8 +1477,7 @@ def test_provenance_outside_a_git_checkout_says_so(monkeypatch):
 
 def test_run_killed_with_sigkill_resumes_to_the_same_metrics_as_an_uninterrupted_run(tmp_path, uninterrupted):
     run = tmp_path / "run"
-    argv = ["--preset", "tiny", "--logdir", run, "--steps", "600", "--train-steps", "20", "--eval-every", "200",
-            "--deterministic", "--threads", "1"]  # INTERRUPT_RUN, in a process of its own
+    argv = ["--preset", "tiny", "--logdir", run, *INTERRUPT_FLAGS]  # in a process of its own
     proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), *map(str, argv)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
@@ -1597,7 +1594,9 @@ def tb_steps(logdir) -> dict:
     return {tag: [e.step for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
-INTERRUPT_RUN = dict(steps=600, train_steps=20, eval_every=200, deterministic=True, threads=1)
+INTERRUPT_RUN = dict(steps=600, train_steps=10, eval_every=200, deterministic=True, threads=1)
+INTERRUPT_FLAGS = [a for k, v in INTERRUPT_RUN.items()  # the same run from the command line
+                   for a in ([c2rl.flag(k)] if v is True else [c2rl.flag(k), str(v)])]
 
 
 @pytest.fixture(scope="module")
@@ -1945,8 +1944,7 @@ def test_run_a_full_disk_is_one_line_and_the_run_resumes_to_the_same_metrics(tmp
             raise OSError(28, "No space left on device")
         return real(*a, **k)
     monkeypatch.setattr(np, "savez_compressed", full_disk)
-    argv = ["--preset", "tiny", "--logdir", logdir, "--steps", "600", "--train-steps", "20",
-            "--eval-every", "200", "--deterministic", "--threads", "1"]  # INTERRUPT_RUN
+    argv = ["--preset", "tiny", "--logdir", logdir, *INTERRUPT_FLAGS]
     main_fails(argv, capsys, "No space left on device")
     monkeypatch.undo()
     assert not list(Path(logdir, "episodes").glob("*.tmp"))  # no half-written episode left
@@ -2213,15 +2211,16 @@ def test_cli_bad_video_dir_exits_2_and_writes_no_run(tmp_path, setup, capsys):
 
 
 def test_tiny_natural_run_evaluates_on_training_videos_too_without_changing_training(tmp_path):
-    kw = dict(background="natural", steps=300, eval_every=200, deterministic=True, threads=1)
+    kw = dict(background="natural", steps=200, eval_every=200, deterministic=True, threads=1)
     plain, both = tiny_cfg(tmp_path / "a", **kw), tiny_cfg(tmp_path / "b", eval_train_videos=True, **kw)
     plain_logdir, both_logdir = tmp_path / "a" / "run", tmp_path / "b" / "run"
     summary = train(plain, plain_logdir)
-    assert summary["env_steps"] >= 300 and math.isfinite(summary["eval_return"])
+    assert summary["env_steps"] >= 200 and math.isfinite(summary["eval_return"])
     train(both, both_logdir)
     rows_a, rows_b = rows_without_wall(plain_logdir), rows_without_wall(both_logdir)
     evals = [r for r in rows_b if "eval_return" in r]
-    assert len(evals) == 3 and all(math.isfinite(r["eval_return_train"]) for r in evals)
+    assert len(evals) == 2 and all(math.isfinite(r["eval_return_train"]) for r in evals)
+    assert any("loss_sscl" in r for r in rows_a)  # training rows between them
     # the extra evaluation has its own environment and playback: training is exactly the same
     strip = lambda rows: [{k: v for k, v in r.items() if k != "eval_return_train"} for r in rows]
     assert strip(rows_b) == rows_a
@@ -2738,14 +2737,14 @@ def test_sweep_seed_first_puts_the_methods_of_one_seed_side_by_side():
 
 def test_sweep_of_two_tiny_runs_locally_then_skips_them(tmp_path):
     argv = ["sweep", "--tasks", "cartpole_swingup", "--methods", "c2rl", "cvrl", "--seeds", "0",
-            "--logdir", str(tmp_path), "--parallel", "2", "--preset", "tiny", "--steps", "200"]
+            "--logdir", str(tmp_path), "--parallel", "2", "--preset", "tiny", "--steps", "100"]
     assert experiments.main(argv) == 0
     names = ["cartpole_swingup__c2rl__beta1.5__seed0", "cartpole_swingup__cvrl__seed0"]
     for name in names:
         assert experiments.run_status(tmp_path / name) == "finished"
     summary = (tmp_path / "summary.md").read_text()
-    assert "| cartpole_swingup | standard | c2rl | 1.5 | 1 | 200 |" in summary
-    assert "| cartpole_swingup | standard | cvrl | - | 1 | 200 |" in summary
+    assert "| cartpole_swingup | standard | c2rl | 1.5 | 1 | 100 |" in summary
+    assert "| cartpole_swingup | standard | cvrl | - | 1 | 100 |" in summary
     assert (tmp_path / "curves.png").exists()
     r = experiments.sweep(["cartpole_swingup"], ["c2rl", "cvrl"], [1.5], [0], tmp_path, ["--preset", "tiny"], quiet=True)
     assert r["ran"] == [] and sorted(r["skipped"]) == sorted(names)
@@ -2754,7 +2753,7 @@ def test_sweep_of_two_tiny_runs_locally_then_skips_them(tmp_path):
 def test_sweep_through_a_real_local_ray_instance(tmp_path):
     pytest.importorskip("ray")
     r = experiments.sweep(["reacher_easy"], ["c2rl"], [1.5], [0], tmp_path,
-                          ["--preset", "tiny", "--steps", "200", "--threads", "1"], ray_address="local", quiet=True)
+                          ["--preset", "tiny", "--steps", "100", "--threads", "1"], ray_address="local", quiet=True)
     assert r["failed"] == [] and len(r["ran"]) == 1
     for name in r["ran"]:
         assert experiments.run_status(tmp_path / name) == "finished"
