@@ -1422,7 +1422,9 @@ def closed_consoles() -> list[str]:
             poll = select.poll()
             poll.register(fd, select.POLLOUT)
             if any(events & select.POLLERR for _, events in poll.poll(0)):
-                os.dup2(os.open(os.devnull, os.O_WRONLY), fd)
+                null = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(null, fd)
+                os.close(null)
                 closed.append(name)
         except (AttributeError, OSError, ValueError):  # no file descriptor (a test's capture)
             pass
