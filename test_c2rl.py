@@ -1420,11 +1420,6 @@ def rows_without_wall(logdir):
     return [{k: v for k, v in r.items() if k not in WALL} for r in read_metrics(logdir)]
 
 
-def c2rl_cli(*args, **kw):
-    return subprocess.run([sys.executable, str(HERE / "c2rl.py"), *map(str, args)], capture_output=True,
-                          text=True, **kw)
-
-
 def dir_snapshot(d: Path) -> dict:
     """Every file's bytes but the lock's, which names the last process that opened the run."""
     return {p: p.read_bytes() for p in sorted(Path(d).rglob("*")) if p.is_file() and p.name != c2rl.LOCK}
