@@ -12,9 +12,11 @@
     python experiments.py baseline RUN_DIR [--action -1 -1]
         uniform random actions or a constant action on the run's own evaluation episodes (same seeds, same initial
         states), beside the run's evaluations: is a flat run a constant action?
-    python experiments.py summary RUN_DIR... [--out summary.md]
+    python experiments.py summary RUN_DIR... [--out summary.md] [--horizons 100000 200000 ...] [--profile P.png]
         the tables a sweep writes, for any run directories: score (mean of the last three
-        evaluations) mean ± std and 95% interval over seeds, C2RL − CVRL, one row per run
+        evaluations) mean ± std and 95% interval over seeds, C2RL − CVRL, one row per run; over
+        two or more tasks the interquartile mean of normalised scores with a stratified-bootstrap
+        interval and the performance profile; each method as it stood at each horizon
     python experiments.py sweep --tasks T... --methods c2rl cvrl --betas 0 0.5 1.5 3 --seeds 0 1 2
                                 [--parallel N | --ray ADDRESS|local] [--logdir ROOT] [c2rl.py flags]
         the grid, one run directory each; finished runs are skipped, interrupted ones resumed;
@@ -534,6 +536,9 @@ def check_root(root: Path):
     check_out(root / "summary.md", "--logdir")
 
 
+HORIZON = 100_000  # a sweep of runs longer than this tabulates them at each multiple of it
+
+
 def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], parallel: int = 1,
           ray_address: str | None = None, quiet: bool = False, seed_first: bool = False) -> dict:
     if parallel < 1:
@@ -586,12 +591,16 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
         say(f"sweep: {name} failed; see {root / 'logs' / (name + '.log')}")
     dirs = [root / spec["name"] for spec in grid(tasks, methods, betas, seeds)
             if (root / spec["name"] / "metrics.jsonl").exists()]
-    table = summary_text(dirs)
+    longest = max((read_run(d)["config"].get("steps", 0) for d in dirs), default=0)
+    horizons = range(HORIZON, longest + 1, HORIZON) if longest > HORIZON else ()
+    table = summary_text(dirs, horizons)
     c2rl.atomic_write(root / "summary.md", lambda tmp: tmp.write_text(table + "\n"))
     say(table)
     if dirs:
         shown = ("eval_return", "eval_return_train") if "--eval-train-videos" in passthrough else ("eval_return",)
         plot([str(d) for d in dirs], str(root / "curves.png"), metrics=shown)
+    if any(len(tasks) > 1 for tasks in normalised_scores(dirs).values()):
+        profile_figure(dirs, root / "profile.png")
     return {"ran": [j[0] for j in jobs], "skipped": [name for name, _ in skipped], "failed": failed, "summary": table}
 
 
@@ -750,11 +759,19 @@ def versions_note(run_dirs: list[Path]) -> str:
             "numerics, so results may differ with them):\n" + "\n".join(lines)) if lines else ""
 
 
-def summary_text(run_dirs: list[Path]) -> str:
-    """summary.md: the table over seeds, C2RL − CVRL, the table of runs, and where the runs' recorded
-    versions differ."""
-    parts = (summary_table(run_dirs), comparison_table(run_dirs), runs_table(run_dirs), versions_note(run_dirs))
+def summary_text(run_dirs: list[Path], horizons=()) -> str:
+    """summary.md: the table over seeds, C2RL − CVRL, the aggregate over tasks, the tables at each
+    of `horizons` env steps, the table of runs, and where the runs' recorded versions differ."""
+    parts = (summary_table(run_dirs), comparison_table(run_dirs), aggregate_table(run_dirs),
+             horizon_table(run_dirs, horizons) if horizons else "", runs_table(run_dirs), versions_note(run_dirs))
     return "\n\n".join(p for p in parts if p)
+
+
+def difference_cells(a, b) -> str:
+    """"diff | [low, high] | reading" of C2RL values `a` against CVRL values `b` (Welch, 95%)."""
+    diff, low, high = welch_ci(a, b)
+    reading = "C2RL ahead" if low > 0 else "CVRL ahead" if high < 0 else "not distinguishable"
+    return f"{diff:.1f} | [{low:.1f}, {high:.1f}] | {reading}"
 
 
 def comparison_table(run_dirs: list[Path]) -> str:
@@ -766,10 +783,158 @@ def comparison_table(run_dirs: list[Path]) -> str:
         cvrl_runs = [r for k, v in groups.items() if k[:3] == (task, bg, "cvrl") for r in v]
         if len(c2rl_runs) < 2 or len(cvrl_runs) < 2:
             continue
-        diff, low, high = welch_ci([score(r["returns"]) for r in c2rl_runs], [score(r["returns"]) for r in cvrl_runs])
-        reading = "C2RL ahead" if low > 0 else "CVRL ahead" if high < 0 else "not distinguishable"
-        lines.append(f"| {task} | {bg} | {len(c2rl_runs)}, {len(cvrl_runs)} | {diff:.1f} | [{low:.1f}, {high:.1f}] | {reading} |")
+        cells = difference_cells([score(r["returns"]) for r in c2rl_runs], [score(r["returns"]) for r in cvrl_runs])
+        lines.append(f"| {task} | {bg} | {len(c2rl_runs)}, {len(cvrl_runs)} | {cells} |")
     return "\n".join(lines)
+
+
+# --- a study at several horizons: how far each run had come at 100k, 200k, ... env steps ----------
+
+def at_horizon(run: dict, horizon: int) -> dict | None:
+    """A run as it stood at `horizon` env steps: its score (mean of the last three evaluations at
+    or before it), its data efficiency (the area under its held-out curve up to it, as the mean of
+    those evaluations, which are evenly spaced) and the same score on the training videos; None when
+    its evaluations have not reached `horizon` yet."""
+    if not len(run["steps"]) or run["steps"][-1] < horizon:
+        return None
+    upto = run["steps"] <= horizon
+    return {"score": score(run["returns"][upto]), "efficiency": float(run["returns"][upto].mean()),
+            "score_train": score(run["returns_train"][upto])}
+
+
+def horizon_groups(run_dirs: list[Path], horizons) -> dict:
+    """{(task, background, method, β, horizon): [at_horizon of each run that reached it]}, finished
+    or not (a 500k run counts at 100k once it has been evaluated there)."""
+    groups = defaultdict(list)
+    for run in map(read_run, run_dirs):
+        task, method, beta = group_key(run["config"])
+        for h in horizons:
+            point = at_horizon(run, h)
+            if point is not None:
+                groups[(task, run["config"].get("background", "standard"), method, beta, h)].append(point)
+    return groups
+
+
+def horizon_table(run_dirs: list[Path], horizons) -> str:
+    """Per task, background, env-step horizon and method, over the seeds that reached it: the score
+    and the data efficiency (mean ± std, ddof 0, and the 95% t-interval of the mean), and the gap of
+    the training videos' score over the held-out one; then C2RL − CVRL of both with Welch intervals."""
+    groups = horizon_groups(run_dirs, horizons)
+    ms = lambda x: f"{np.mean(x):.1f} ± {np.std(x):.1f}"
+    ci = lambda x: "[{:.1f}, {:.1f}]".format(*mean_ci(x)) if len(x) > 1 else "-"
+    lines = ["| task | background | env steps | method | seeds | score (last 3) | 95% CI | data efficiency (mean of "
+             "evaluations) | 95% CI | training videos − held-out score |", "|-|-|-|-|-|-|-|-|-|-|"]
+    for key in sorted(groups, key=lambda k: (k[0], k[1], k[4], k[2], str(k[3]))):
+        points = groups[key]
+        values = {name: [p[name] for p in points] for name in ("score", "efficiency")}
+        gaps = [p["score_train"] - p["score"] for p in points]
+        beta = "" if key[3] is None else f" β={key[3]:g}"
+        lines.append(f"| {key[0]} | {key[1]} | {key[4]} | {key[2]}{beta} | {len(points)} | {ms(values['score'])} | "
+                     f"{ci(values['score'])} | {ms(values['efficiency'])} | {ci(values['efficiency'])} | "
+                     f"{ms(gaps) if np.all(np.isfinite(gaps)) else '-'} |")
+    lines += ["", "| task | background | env steps | seeds (C2RL, CVRL) | C2RL − CVRL score | 95% CI | reading | "
+              "C2RL − CVRL data efficiency | 95% CI | reading |", "|-|-|-|-|-|-|-|-|-|-|"]
+    for task, bg, h in sorted({(k[0], k[1], k[4]) for k in groups}):
+        pick = lambda method: [p for k, v in groups.items() if (k[0], k[1], k[2], k[4]) == (task, bg, method, h) for p in v]
+        a, b = pick("c2rl"), pick("cvrl")
+        if len(a) > 1 and len(b) > 1:
+            cells = [difference_cells([p[n] for p in a], [p[n] for p in b]) for n in ("score", "efficiency")]
+            lines.append(f"| {task} | {bg} | {h} | {len(a)}, {len(b)} | {cells[0]} | {cells[1]} |")
+    return "\n".join(lines)
+
+
+# --- aggregates over tasks: interquartile mean and performance profile (Agarwal et al., 2021) ----
+
+def iqm(x) -> float:
+    """The interquartile mean: the mean of the middle half, a quarter of the values cut from each
+    end (scipy's trim_mean, as rliable computes it)."""
+    from scipy import stats
+    return float(stats.trim_mean(np.asarray(x, float).ravel(), 0.25))
+
+
+def stratified_bootstrap(by_task: list, statistic, level: float = 0.95, resamples: int = 10000,
+                         seed: int = 0) -> tuple[float, float]:
+    """The percentile interval of statistic(all runs) when each task's seeds are resampled with
+    replacement within that task (scipy's bootstrap over one sample per task); a task of one seed
+    contributes its one run to every resample."""
+    import warnings
+    from scipy import stats
+    stat = lambda *xs, axis=-1: statistic(np.concatenate(xs, axis=axis), axis=axis)
+    samples = [np.asarray(x, float) for x in by_task]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", stats.DegenerateDataWarning)  # all seeds of every task equal: the point
+        r = stats.bootstrap(samples, stat, n_resamples=resamples, confidence_level=level, method="percentile",
+                            rng=np.random.default_rng(seed))
+    return float(r.confidence_interval.low), float(r.confidence_interval.high)
+
+
+MAX_RETURN = 1000.0  # a DMC episode: 1000 env steps of reward in [0, 1]
+
+
+def normalised_scores(run_dirs: list[Path]) -> dict:
+    """{(background, method, β): {task: [score / MAX_RETURN of each finished run]}}."""
+    out = defaultdict(dict)
+    for (task, bg, method, beta), runs in summary_groups(run_dirs).items():
+        out[(bg, method, beta)][task] = [score(r["returns"]) / MAX_RETURN for r in runs]
+    return out
+
+
+def aggregate_table(run_dirs: list[Path]) -> str:
+    """Per background and method over two or more tasks: the IQM and the mean of the normalised
+    scores of all runs, each with its stratified-bootstrap 95% interval; "" with fewer tasks."""
+    from scipy import stats
+    trimmed = lambda x, axis: stats.trim_mean(x, 0.25, axis=axis)
+    lines = ["| background | method | tasks | runs | IQM normalised score | 95% CI (stratified bootstrap) | "
+             "mean normalised score | 95% CI |", "|-|-|-|-|-|-|-|-|"]
+    for (bg, method, beta), tasks in sorted(normalised_scores(run_dirs).items(), key=str):
+        if len(tasks) < 2:
+            continue
+        by_task = [tasks[t] for t in sorted(tasks)]
+        runs = np.concatenate(by_task)
+        cells = []
+        for point, statistic in ((iqm(runs), trimmed), (float(runs.mean()), lambda x, axis: np.mean(x, axis=axis))):
+            cells.append(f"{point:.3f} | [{{:.3f}}, {{:.3f}}]".format(*stratified_bootstrap(by_task, statistic)))
+        name = method + ("" if beta is None else f" β={beta:g}")
+        lines.append(f"| {bg} | {name} | {len(tasks)} | {len(runs)} | {cells[0]} | {cells[1]} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def fraction_above(scores, taus) -> np.ndarray:
+    """The performance profile: for each τ the fraction of runs whose normalised score exceeds τ."""
+    scores = np.asarray(scores, float).ravel()
+    return (scores[None, :] > np.asarray(taus, float)[:, None]).mean(1)
+
+
+def profile_figure(run_dirs: list[Path], out: Path) -> Path:
+    """The performance profile of each background and method over its tasks, with the
+    stratified-bootstrap 95% band of each point."""
+    check_out(out, "--profile")
+    groups = {k: v for k, v in normalised_scores(run_dirs).items() if len(v) > 1}
+    if not groups:
+        raise ValueError("a performance profile needs finished runs of two or more tasks")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    taus = np.linspace(0, 1, 101)
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    for (bg, method, beta), tasks in sorted(groups.items(), key=str):
+        by_task = [tasks[t] for t in sorted(tasks)]
+        runs = np.concatenate(by_task)
+        bands = np.array([stratified_bootstrap(by_task, lambda x, axis, t=t: (x > t).mean(axis=axis), resamples=2000)
+                          for t in taus])
+        name = f"{method}{'' if beta is None else f' β={beta:g}'}, {bg} ({len(tasks)} tasks, {len(runs)} runs)"
+        line, = ax.plot(taus, fraction_above(runs, taus), label=name)
+        ax.fill_between(taus, bands[:, 0], bands[:, 1], color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("normalised score τ (return / 1000)")
+    ax.set_ylabel("fraction of runs with score > τ")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, out)
+    plt.close(fig)
+    return Path(out)
 
 
 # --- CLI ----------------------------------------------------------------------------------------
@@ -807,6 +972,10 @@ def main(argv=None) -> int:
     p = sub.add_parser("summary", help="summary.md of run directories: over seeds, C2RL − CVRL, per run")
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--out", default=None, help="markdown file to write (default: print only)")
+    p.add_argument("--horizons", nargs="+", type=int, default=(), metavar="STEPS",
+                   help="also each method's score, data efficiency and C2RL − CVRL as they stood at these env steps")
+    p.add_argument("--profile", default=None, metavar="PNG",
+                   help="also the performance profile over tasks (fraction of runs above each normalised score)")
     p = sub.add_parser("sweep", help="a grid of runs, locally or on Ray; unknown flags go to c2rl.py")
     p.add_argument("--tasks", nargs="+", required=True)
     p.add_argument("--methods", nargs="+", default=["c2rl"], choices=["c2rl", "cvrl"])
@@ -836,11 +1005,16 @@ def main(argv=None) -> int:
             print(costs_table([Path(d) for d in args.runs]))
         elif args.command == "summary":
             out = None if args.out is None else check_out(args.out)
-            text = summary_text([Path(d) for d in args.runs])
+            profile = None if args.profile is None else check_out(args.profile, "--profile")
+            if any(h < 1 for h in args.horizons):
+                raise ValueError("--horizons must be env steps >= 1")
+            text = summary_text([Path(d) for d in args.runs], args.horizons)
             print(text)
             if out is not None:
                 c2rl.atomic_write(out, lambda tmp: tmp.write_text(text + "\n"))
                 print(f"wrote {out}")
+            if profile is not None:
+                print(f"wrote {profile_figure([Path(d) for d in args.runs], profile)}")
         elif args.command == "similarity":
             r = similarity_experiment(args.task, args.episodes, args.updates, args.seed, args.preset, Path(args.out))
             print(similarity_table(r))

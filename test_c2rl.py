@@ -2578,6 +2578,12 @@ def test_summary_and_baseline_on_odd_runs_say_what_is_wrong_in_one_line(tmp_path
         assert experiments.main(["summary", str(tmp_path / name)]) == 2
         err = capsys.readouterr().err.strip()
         assert says in err and str(tmp_path / name / "metrics.jsonl") in err and len(err.splitlines()) == 1
+    for flags, says in ((["--horizons", "0"], "--horizons must be env steps >= 1"),
+                        (["--profile", str(tmp_path / "p.png")], "needs finished runs of two or more tasks"),
+                        (["--profile", str(tmp_path / "no" / "p.png"), "--out", str(tmp_path / "s.md")], "does not exist")):
+        assert experiments.main(["summary", str(tmp_path / "nobeta"), *flags]) == 2
+        err = capsys.readouterr().err.strip()
+        assert says in err and len(err.splitlines()) == 1 and not (tmp_path / "s.md").exists()
 
 
 def test_costs_are_the_phase_timings_of_a_runs_rows_per_5k_env_steps(tmp_path, capsys):
@@ -2689,6 +2695,63 @@ def test_experiments_welch_interval_and_the_comparison_reading(tmp_path):
     assert "| reacher_easy | natural | 3, 3 | 9.0 |" in table and ("C2RL ahead" if low > 0 else "not distinguishable") in table
 
 
+def test_horizon_table_takes_each_run_as_it_stood_at_each_horizon(tmp_path):
+    # evaluations every 100 env steps; C2RL seed 2 is still running at 250 (it has no evaluation at 300)
+    curves = {("c2rl", 0): [0, 10, 20, 30], ("c2rl", 1): [0, 20, 40, 50], ("c2rl", 2): [5, 15, 25],
+              ("cvrl", 0): [0, 5, 10, 15], ("cvrl", 1): [0, 10, 15, 20]}
+    for (method, seed), returns in curves.items():
+        rows = [{"env_steps": 100 * i, "eval_return": v, "eval_return_train": v + 3 * seed} for i, v in enumerate(returns)]
+        write_run(tmp_path / f"{method}{seed}", {"task": "cartpole_swingup", "method": method, "beta": 1.5, "seed": seed,
+                                                 "steps": 500, "background": "natural"}, rows + [{"env_steps": 100 * len(returns) - 50}])
+    dirs = sorted(tmp_path.iterdir())
+    lines = experiments.horizon_table(dirs, [200, 300]).splitlines()
+    row = lambda h, method: [c.strip() for c in next(l for l in lines if f"| {h} | {method}" in l).strip("|").split("|")]
+    at200 = [np.mean(c[:3]) for c in (curves[("c2rl", s)] for s in (0, 1, 2))]  # the last three up to 200
+    eff200 = at200  # three evaluations up to 200: their mean is the score too
+    assert row(200, "c2rl β=1.5")[4:6] == ["3", f"{np.mean(at200):.1f} ± {np.std(at200):.1f}"]
+    assert row(200, "c2rl β=1.5")[7] == f"{np.mean(eff200):.1f} ± {np.std(eff200):.1f}"
+    assert row(200, "c2rl β=1.5")[9] == f"3.0 ± {np.std([0, 3, 6]):.1f}"  # training videos up to 200 too
+    at300 = [np.mean(curves[("c2rl", s)][1:]) for s in (0, 1)]  # seed 2 has not reached 300: left out
+    eff300 = [np.mean(curves[("c2rl", s)]) for s in (0, 1)]  # data efficiency: every evaluation up to 300
+    assert row(300, "c2rl β=1.5")[4:8] == ["2", f"{np.mean(at300):.1f} ± {np.std(at300):.1f}",
+                                           "[{:.1f}, {:.1f}]".format(*experiments.mean_ci(at300)),
+                                           f"{np.mean(eff300):.1f} ± {np.std(eff300):.1f}"]
+    assert row(300, "c2rl β=1.5")[9] == "1.5 ± 1.5"  # training videos above held-out by 3 × seed
+    cvrl300 = [np.mean(curves[("cvrl", s)][1:]) for s in (0, 1)]
+    diff = next(l for l in lines if l.startswith("| cartpole_swingup | natural | 300 | 2, 2 |"))
+    assert experiments.difference_cells(at300, cvrl300) in diff
+    assert experiments.difference_cells(eff300, [np.mean(curves[("cvrl", s)]) for s in (0, 1)]) in diff
+    assert not any("| 400 |" in l for l in experiments.horizon_table(dirs, [400]).splitlines())  # nobody there yet
+
+
+def test_iqm_and_its_stratified_bootstrap_interval(tmp_path):
+    from scipy import stats
+    x = np.arange(18.0) ** 2
+    assert experiments.iqm(x) == pytest.approx(np.sort(x)[4:14].mean())  # 18 runs: 4 cut from each end
+    trimmed = lambda v, axis: stats.trim_mean(v, 0.25, axis=axis)
+    same_seeds = [np.full(3, v) for v in (0.1, 0.4, 0.9, 0.2, 0.6, 0.3)]  # seeds agree within every task ...
+    low, high = experiments.stratified_bootstrap(same_seeds, trimmed, resamples=500)
+    assert low == high == pytest.approx(experiments.iqm(np.concatenate(same_seeds)))  # ... so resampling within tasks cannot move it
+    spread = [np.array([0.1, 0.2, 0.3]) + 0.1 * t for t in range(6)]
+    low, high = experiments.stratified_bootstrap(spread, trimmed, resamples=2000)
+    assert low < experiments.iqm(np.concatenate(spread)) < high
+    assert (low, high) == experiments.stratified_bootstrap(spread, trimmed, resamples=2000)  # seeded
+    np.testing.assert_allclose(experiments.fraction_above([0.1, 0.5, 0.5, 0.9], [0.0, 0.5, 0.95]), [1.0, 0.25, 0.0])
+    for t, task in enumerate(("cartpole_swingup", "reacher_easy", "walker_walk")):
+        for seed in (0, 1):
+            write_run(tmp_path / f"{task}{seed}", {"task": task, "method": "c2rl", "beta": 1.5, "seed": seed, "steps": 200},
+                      [{"env_steps": s, "eval_return": 100.0 * (t + 1) + 50 * seed} for s in (0, 100, 200)])
+    dirs = sorted(tmp_path.iterdir())
+    normalised = experiments.normalised_scores(dirs)[("standard", "c2rl", 1.5)]
+    assert normalised["walker_walk"] == [0.3, 0.35]  # return / 1000
+    row = experiments.aggregate_table(dirs).splitlines()[2]
+    all_runs = np.concatenate(list(normalised.values()))
+    assert row.startswith(f"| standard | c2rl β=1.5 | 3 | 6 | {experiments.iqm(all_runs):.3f} | [")
+    assert experiments.aggregate_table(dirs[:2]) == ""  # one task: nothing to aggregate
+    assert experiments.main(["summary", *map(str, dirs), "--profile", str(tmp_path / "p.png")]) == 0
+    assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+
+
 def test_analyze_a_run_that_never_trained_uses_the_range_of_its_episodes(tmp_path):
     cfg = tiny_cfg(tmp_path, task="cartpole_swingup", steps=300, prefill=1000)  # random actions only
     logdir = str(tmp_path / "run")
@@ -2730,7 +2793,7 @@ def test_sweep_seed_first_puts_the_methods_of_one_seed_side_by_side():
     assert [s["seed"] for s in first] == [0, 0, 1, 1, 2, 2]
 
 
-def test_sweep_of_two_tiny_runs_locally_then_skips_them(tmp_path):
+def test_sweep_of_two_tiny_runs_locally_then_skips_them(tmp_path, monkeypatch):
     argv = ["sweep", "--tasks", "cartpole_swingup", "--methods", "c2rl", "cvrl", "--seeds", "0",
             "--logdir", str(tmp_path), "--parallel", "2", "--preset", "tiny", "--steps", "100"]
     assert experiments.main(argv) == 0
@@ -2740,9 +2803,11 @@ def test_sweep_of_two_tiny_runs_locally_then_skips_them(tmp_path):
     summary = (tmp_path / "summary.md").read_text()
     assert "| cartpole_swingup | standard | c2rl | 1.5 | 1 | 100 |" in summary
     assert "| cartpole_swingup | standard | cvrl | - | 1 | 100 |" in summary
-    assert (tmp_path / "curves.png").exists()
+    assert (tmp_path / "curves.png").exists() and "| env steps | method |" not in summary
+    monkeypatch.setattr(experiments, "HORIZON", 50)  # runs longer than a horizon: tabulated at each multiple of it
     r = experiments.sweep(["cartpole_swingup"], ["c2rl", "cvrl"], [1.5], [0], tmp_path, ["--preset", "tiny"], quiet=True)
     assert r["ran"] == [] and sorted(r["skipped"]) == sorted(names)
+    assert "| cartpole_swingup | standard | 100 | cvrl | 1 |" in (tmp_path / "summary.md").read_text()
 
 
 def test_sweep_through_a_real_local_ray_instance(tmp_path):
