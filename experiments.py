@@ -759,10 +759,12 @@ def versions_note(run_dirs: list[Path]) -> str:
             "numerics, so results may differ with them):\n" + "\n".join(lines)) if lines else ""
 
 
-def summary_text(run_dirs: list[Path], horizons=()) -> str:
+def summary_text(run_dirs: list[Path], horizons=(), random: dict | None = None) -> str:
     """summary.md: the table over seeds, C2RL − CVRL, the aggregate over tasks, the tables at each
-    of `horizons` env steps, the table of runs, and where the runs' recorded versions differ."""
-    parts = (summary_table(run_dirs), comparison_table(run_dirs), aggregate_table(run_dirs),
+    of `horizons` env steps, the table of runs, and where the runs' recorded versions differ; with
+    `random` (random_scores), the table of evidence beside random actions and the anchors first."""
+    parts = (evidence_table(run_dirs, random) if random is not None else "", summary_table(run_dirs),
+             comparison_table(run_dirs), aggregate_table(run_dirs),
              horizon_table(run_dirs, horizons) if horizons else "", runs_table(run_dirs), versions_note(run_dirs))
     return "\n\n".join(p for p in parts if p)
 
@@ -785,6 +787,45 @@ def comparison_table(run_dirs: list[Path]) -> str:
             continue
         cells = difference_cells([score(r["returns"]) for r in c2rl_runs], [score(r["returns"]) for r in cvrl_runs])
         lines.append(f"| {task} | {bg} | {len(c2rl_runs)}, {len(cvrl_runs)} | {cells} |")
+    return "\n".join(lines)
+
+
+# Published scores at 100k env steps on the standard background, beside which the six-task table is
+# read (context, not a ranking: other code, other budgets): Dreamer v1's own per-seed score file
+# (5 seeds, mean ± std over seeds) and the Dreamer column of CURL's Table 1 (Laskin et al., 2020).
+ANCHORS_100K = {"cartpole_swingup": ((139, 74), 326), "reacher_easy": ((125, 39), 314),
+                "walker_walk": ((137, 58), 277), "cheetah_run": ((128, 51), 235),
+                "finger_spin": ((8, 8), 341), "ball_in_cup_catch": ((73, 91), 246)}
+
+
+def random_scores(run_dirs: list[Path], seed: int = 0) -> dict:
+    """{run directory: the score of uniform random actions on its own held-out evaluation episodes}
+    (baseline(), physics only)."""
+    out = {}
+    for d in run_dirs:
+        steps, _, returns = baseline(Path(d), None, seed)["eval_return"]
+        out[Path(d)] = score(returns)
+    return out
+
+
+def evidence_table(run_dirs: list[Path], random: dict | None = None) -> str:
+    """Per task, background and method over finished runs: the score as mean ± std with its 95%
+    t-interval, each seed's score, the mean wall time; the random policy's score on the same
+    episodes (the mean over the runs, where `random` holds them); the anchors at 100k env steps."""
+    groups = summary_groups(run_dirs)
+    lines = ["| task | background | method | seeds | score (last 3) | 95% CI | per seed | wall time (min) | "
+             "random actions, same episodes | Dreamer v1, 5 seeds | CURL's Dreamer |", "|-|-|-|-|-|-|-|-|-|-|-|"]
+    for key in sorted(groups, key=str):
+        runs = sorted(groups[key], key=lambda r: r["config"].get("seed", 0))
+        scores = [score(r["returns"]) for r in runs]
+        ci = "[{:.1f}, {:.1f}]".format(*mean_ci(scores)) if len(scores) > 1 else "-"
+        chance = [random[r["dir"]] for r in runs if random and r["dir"] in random]
+        (dreamer, dreamer_std), curl = ANCHORS_100K.get(key[0], ((None, None), None))
+        anchors = (f"{dreamer} ± {dreamer_std} | {curl}" if key[1] == "standard" and dreamer is not None else "- | -")
+        name = key[2] + ("" if key[3] is None else f" β={key[3]:g}")
+        lines.append(f"| {key[0]} | {key[1]} | {name} | {len(runs)} | {np.mean(scores):.1f} ± {np.std(scores):.1f} | {ci} | "
+                     f"{', '.join(f'{x:.1f}' for x in scores)} | {np.mean([r['wall_s'] for r in runs]) / 60:.1f} | "
+                     f"{f'{np.mean(chance):.1f}' if chance else '-'} | {anchors} |")
     return "\n".join(lines)
 
 
@@ -976,6 +1017,9 @@ def main(argv=None) -> int:
                    help="also each method's score, data efficiency and C2RL − CVRL as they stood at these env steps")
     p.add_argument("--profile", default=None, metavar="PNG",
                    help="also the performance profile over tasks (fraction of runs above each normalised score)")
+    p.add_argument("--random", action="store_true",
+                   help="also per task the score of random actions on the runs' own evaluation episodes (physics "
+                        "only, minutes), beside the published 100k anchors")
     p = sub.add_parser("sweep", help="a grid of runs, locally or on Ray; unknown flags go to c2rl.py")
     p.add_argument("--tasks", nargs="+", required=True)
     p.add_argument("--methods", nargs="+", default=["c2rl"], choices=["c2rl", "cvrl"])
@@ -1008,13 +1052,15 @@ def main(argv=None) -> int:
             profile = None if args.profile is None else check_out(args.profile, "--profile")
             if any(h < 1 for h in args.horizons):
                 raise ValueError("--horizons must be env steps >= 1")
-            text = summary_text([Path(d) for d in args.runs], args.horizons)
+            dirs = [Path(d) for d in args.runs]
+            finished = [r["dir"] for runs in summary_groups(dirs).values() for r in runs]
+            text = summary_text(dirs, args.horizons, random_scores(finished) if args.random else None)
             print(text)
             if out is not None:
                 c2rl.atomic_write(out, lambda tmp: tmp.write_text(text + "\n"))
                 print(f"wrote {out}")
             if profile is not None:
-                print(f"wrote {profile_figure([Path(d) for d in args.runs], profile)}")
+                print(f"wrote {profile_figure(dirs, profile)}")
         elif args.command == "similarity":
             r = similarity_experiment(args.task, args.episodes, args.updates, args.seed, args.preset, Path(args.out))
             print(similarity_table(r))

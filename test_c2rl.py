@@ -2724,6 +2724,31 @@ def test_horizon_table_takes_each_run_as_it_stood_at_each_horizon(tmp_path):
     assert not any("| 400 |" in l for l in experiments.horizon_table(dirs, [400]).splitlines())  # nobody there yet
 
 
+def test_evidence_table_beside_random_actions_and_the_published_anchors(tmp_path, monkeypatch, capsys):
+    for task, background in (("walker_walk", "standard"), ("reacher_easy", "natural")):
+        for seed in (1, 0, 2):
+            rows = [{"env_steps": s, "eval_return": 10.0 * seed + s / 100, "wall_s": 60.0 * (seed + 1) * s / 200}
+                    for s in (0, 100, 200)]
+            write_run(tmp_path / f"{task}{seed}", {"task": task, "method": "c2rl", "beta": 1.5, "seed": seed,
+                                                   "steps": 200, "background": background}, rows)
+    dirs = sorted(tmp_path.iterdir())
+
+    def fake_baseline(run_dir, action, seed):  # random actions: 1, 2, 3, 4 + the run's seed on its 4 evaluations
+        run_seed = json.loads((Path(run_dir) / "config.json").read_text())["seed"]
+        return {"eval_return": (np.array([0, 100, 200]), None, np.array([1.0, 2, 3, 4]) + run_seed)}
+    monkeypatch.setattr(experiments, "baseline", fake_baseline)
+    random = experiments.random_scores(dirs)
+    assert random[tmp_path / "walker_walk2"] == pytest.approx(5.0)  # the last three: (2+3+4)/3 + 2
+    lines = experiments.evidence_table(dirs, random).splitlines()
+    walker = [c.strip() for c in next(l for l in lines if l.startswith("| walker_walk")).strip("|").split("|")]
+    scores = [1.0, 11.0, 21.0]  # seeds 0, 1, 2: the mean of 10·seed + 0, 1, 2
+    assert walker[3:5] == ["3", f"11.0 ± {np.std(scores):.1f}"]
+    assert walker[6:] == ["1.0, 11.0, 21.0", "2.0", "4.0", "137 ± 58", "277"]  # wall: 1, 2, 3 min; random (3+4+5)/3
+    assert next(l for l in lines if l.startswith("| reacher_easy")).endswith("| - | - |")  # anchors are standard-only
+    assert experiments.main(["summary", *map(str, dirs), "--random"]) == 0
+    assert "\n".join(lines) in capsys.readouterr().out
+
+
 def test_iqm_and_its_stratified_bootstrap_interval(tmp_path):
     from scipy import stats
     x = np.arange(18.0) ** 2
