@@ -762,10 +762,11 @@ def versions_note(run_dirs: list[Path]) -> str:
 def summary_text(run_dirs: list[Path], horizons=(), random: dict | None = None) -> str:
     """summary.md: the table over seeds, C2RL − CVRL, the aggregate over tasks, the tables at each
     of `horizons` env steps, the table of runs, and where the runs' recorded versions differ; with
-    `random` (random_scores), the table of evidence beside random actions and the anchors first."""
+    `random` (random_curves), the table of evidence beside random actions and the anchors first."""
     parts = (evidence_table(run_dirs, random) if random is not None else "", summary_table(run_dirs),
              comparison_table(run_dirs), aggregate_table(run_dirs),
-             horizon_table(run_dirs, horizons) if horizons else "", runs_table(run_dirs), versions_note(run_dirs))
+             horizon_table(run_dirs, horizons, random) if horizons else "", runs_table(run_dirs),
+             versions_note(run_dirs))
     return "\n\n".join(p for p in parts if p)
 
 
@@ -798,20 +799,18 @@ ANCHORS_100K = {"cartpole_swingup": ((139, 74), 326), "reacher_easy": ((125, 39)
                 "finger_spin": ((8, 8), 341), "ball_in_cup_catch": ((73, 91), 246)}
 
 
-def random_scores(run_dirs: list[Path], seed: int = 0) -> dict:
-    """{run directory: the score of uniform random actions on its own held-out evaluation episodes}
-    (baseline(), physics only)."""
-    out = {}
-    for d in run_dirs:
-        steps, _, returns = baseline(Path(d), None, seed)["eval_return"]
-        out[Path(d)] = score(returns)
-    return out
+def random_curves(run_dirs: list[Path], seed: int = 0) -> dict:
+    """{run directory: the return of uniform random actions on each of its held-out evaluations'
+    own episodes} (baseline(), physics only)."""
+    return {Path(d): baseline(Path(d), None, seed)["eval_return"][2] for d in run_dirs
+            if len(read_run(d)["returns"])}  # a run not evaluated yet has nothing to compare with
 
 
 def evidence_table(run_dirs: list[Path], random: dict | None = None) -> str:
     """Per task, background and method over finished runs: the score as mean ± std with its 95%
     t-interval, each seed's score, the mean wall time; the random policy's score on the same
-    episodes (the mean over the runs, where `random` holds them); the anchors at 100k env steps."""
+    episodes (the mean over the runs of its score, where `random` (random_curves) holds them); the
+    anchors at 100k env steps."""
     groups = summary_groups(run_dirs)
     lines = ["| task | background | method | seeds | score (last 3) | 95% CI | per seed | wall time (min) | "
              "random actions, same episodes | Dreamer v1, 5 seeds | CURL's Dreamer |", "|-|-|-|-|-|-|-|-|-|-|-|"]
@@ -819,7 +818,7 @@ def evidence_table(run_dirs: list[Path], random: dict | None = None) -> str:
         runs = sorted(groups[key], key=lambda r: r["config"].get("seed", 0))
         scores = [score(r["returns"]) for r in runs]
         ci = "[{:.1f}, {:.1f}]".format(*mean_ci(scores)) if len(scores) > 1 else "-"
-        chance = [random[r["dir"]] for r in runs if random and r["dir"] in random]
+        chance = [score(random[r["dir"]]) for r in runs if random and r["dir"] in random]
         (dreamer, dreamer_std), curl = ANCHORS_100K.get(key[0], ((None, None), None))
         anchors = (f"{dreamer} ± {dreamer_std} | {curl}" if key[1] == "standard" and dreamer is not None else "- | -")
         name = key[2] + ("" if key[3] is None else f" β={key[3]:g}")
@@ -831,40 +830,44 @@ def evidence_table(run_dirs: list[Path], random: dict | None = None) -> str:
 
 # --- a study at several horizons: how far each run had come at 100k, 200k, ... env steps ----------
 
-def at_horizon(run: dict, horizon: int) -> dict | None:
+def at_horizon(run: dict, horizon: int, random=None) -> dict | None:
     """A run as it stood at `horizon` env steps: its score (mean of the last three evaluations at
     or before it), its data efficiency (the area under its held-out curve up to it, as the mean of
-    those evaluations, which are evenly spaced) and the same score on the training videos; None when
-    its evaluations have not reached `horizon` yet."""
+    those evaluations, which are evenly spaced), the same score on the training videos and, given
+    `random` (its random_curves entry), random actions' score on the same episodes; None when its
+    evaluations have not reached `horizon` yet."""
     if not len(run["steps"]) or run["steps"][-1] < horizon:
         return None
     upto = run["steps"] <= horizon
     return {"score": score(run["returns"][upto]), "efficiency": float(run["returns"][upto].mean()),
-            "score_train": score(run["returns_train"][upto])}
+            "score_train": score(run["returns_train"][upto]),
+            "score_random": np.nan if random is None else score(np.asarray(random)[upto])}
 
 
-def horizon_groups(run_dirs: list[Path], horizons) -> dict:
+def horizon_groups(run_dirs: list[Path], horizons, random: dict | None = None) -> dict:
     """{(task, background, method, β, horizon): [at_horizon of each run that reached it]}, finished
     or not (a 500k run counts at 100k once it has been evaluated there)."""
     groups = defaultdict(list)
     for run in map(read_run, run_dirs):
         task, method, beta = group_key(run["config"])
         for h in horizons:
-            point = at_horizon(run, h)
+            point = at_horizon(run, h, (random or {}).get(run["dir"]))
             if point is not None:
                 groups[(task, run["config"].get("background", "standard"), method, beta, h)].append(point)
     return groups
 
 
-def horizon_table(run_dirs: list[Path], horizons) -> str:
+def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) -> str:
     """Per task, background, env-step horizon and method, over the seeds that reached it: the score
-    and the data efficiency (mean ± std, ddof 0, and the 95% t-interval of the mean), and the gap of
-    the training videos' score over the held-out one; then C2RL − CVRL of both with Welch intervals."""
-    groups = horizon_groups(run_dirs, horizons)
-    ms = lambda x: f"{np.mean(x):.1f} ± {np.std(x):.1f}"
+    and the data efficiency (mean ± std, ddof 0, and the 95% t-interval of the mean), the gap of the
+    training videos' score over the held-out one and, given `random` (random_curves), the score of
+    random actions on the same episodes; then C2RL − CVRL of both with Welch intervals."""
+    groups = horizon_groups(run_dirs, horizons, random)
+    ms = lambda x: f"{np.mean(x):.1f} ± {np.std(x):.1f}" if np.all(np.isfinite(x)) else "-"
     ci = lambda x: "[{:.1f}, {:.1f}]".format(*mean_ci(x)) if len(x) > 1 else "-"
     lines = ["| task | background | env steps | method | seeds | score (last 3) | 95% CI | data efficiency (mean of "
-             "evaluations) | 95% CI | training videos − held-out score |", "|-|-|-|-|-|-|-|-|-|-|"]
+             "evaluations) | 95% CI | training videos − held-out score | random actions, same episodes |",
+             "|-|-|-|-|-|-|-|-|-|-|-|"]
     for key in sorted(groups, key=lambda k: (k[0], k[1], k[4], k[2], str(k[3]))):
         points = groups[key]
         values = {name: [p[name] for p in points] for name in ("score", "efficiency")}
@@ -872,7 +875,7 @@ def horizon_table(run_dirs: list[Path], horizons) -> str:
         beta = "" if key[3] is None else f" β={key[3]:g}"
         lines.append(f"| {key[0]} | {key[1]} | {key[4]} | {key[2]}{beta} | {len(points)} | {ms(values['score'])} | "
                      f"{ci(values['score'])} | {ms(values['efficiency'])} | {ci(values['efficiency'])} | "
-                     f"{ms(gaps) if np.all(np.isfinite(gaps)) else '-'} |")
+                     f"{ms(gaps)} | {ms([p['score_random'] for p in points])} |")
     lines += ["", "| task | background | env steps | seeds (C2RL, CVRL) | C2RL − CVRL score | 95% CI | reading | "
               "C2RL − CVRL data efficiency | 95% CI | reading |", "|-|-|-|-|-|-|-|-|-|-|"]
     for task, bg, h in sorted({(k[0], k[1], k[4]) for k in groups}):
@@ -1053,8 +1056,7 @@ def main(argv=None) -> int:
             if any(h < 1 for h in args.horizons):
                 raise ValueError("--horizons must be env steps >= 1")
             dirs = [Path(d) for d in args.runs]
-            finished = [r["dir"] for runs in summary_groups(dirs).values() for r in runs]
-            text = summary_text(dirs, args.horizons, random_scores(finished) if args.random else None)
+            text = summary_text(dirs, args.horizons, random_curves(dirs) if args.random else None)
             print(text)
             if out is not None:
                 c2rl.atomic_write(out, lambda tmp: tmp.write_text(text + "\n"))

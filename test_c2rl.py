@@ -2733,17 +2733,21 @@ def test_evidence_table_beside_random_actions_and_the_published_anchors(tmp_path
                                                    "steps": 200, "background": background}, rows)
     dirs = sorted(tmp_path.iterdir())
 
-    def fake_baseline(run_dir, action, seed):  # random actions: 1, 2, 3, 4 + the run's seed on its 4 evaluations
+    def fake_baseline(run_dir, action, seed):  # random actions: 1, 2, 4 + the run's seed on its 3 evaluations
         run_seed = json.loads((Path(run_dir) / "config.json").read_text())["seed"]
-        return {"eval_return": (np.array([0, 100, 200]), None, np.array([1.0, 2, 3, 4]) + run_seed)}
+        return {"eval_return": (np.array([0, 100, 200]), None, np.array([1.0, 2, 4]) + run_seed)}
     monkeypatch.setattr(experiments, "baseline", fake_baseline)
-    random = experiments.random_scores(dirs)
-    assert random[tmp_path / "walker_walk2"] == pytest.approx(5.0)  # the last three: (2+3+4)/3 + 2
+    write_run(tmp_path / "later", {"task": "walker_walk", "method": "c2rl", "seed": 3, "steps": 200}, [{"env_steps": 0}])
+    random = experiments.random_curves([*dirs, tmp_path / "later"])
+    assert list(random) == dirs  # a run not evaluated yet is left out
+    np.testing.assert_allclose(random[tmp_path / "walker_walk2"], [3.0, 4.0, 6.0])
+    horizon = next(l for l in experiments.horizon_table(dirs, [100], random).splitlines() if l.startswith("| walker_walk"))
+    assert horizon.endswith(f"| 2.5 ± {np.std([1.5, 2.5, 3.5]):.1f} |")  # random actions up to 100: (1+2)/2 + seed
     lines = experiments.evidence_table(dirs, random).splitlines()
     walker = [c.strip() for c in next(l for l in lines if l.startswith("| walker_walk")).strip("|").split("|")]
     scores = [1.0, 11.0, 21.0]  # seeds 0, 1, 2: the mean of 10·seed + 0, 1, 2
     assert walker[3:5] == ["3", f"11.0 ± {np.std(scores):.1f}"]
-    assert walker[6:] == ["1.0, 11.0, 21.0", "2.0", "4.0", "137 ± 58", "277"]  # wall: 1, 2, 3 min; random (3+4+5)/3
+    assert walker[6:] == ["1.0, 11.0, 21.0", "2.0", f"{7 / 3 + 1:.1f}", "137 ± 58", "277"]  # wall: 1, 2, 3 min
     assert next(l for l in lines if l.startswith("| reacher_easy")).endswith("| - | - |")  # anchors are standard-only
     assert experiments.main(["summary", *map(str, dirs), "--random"]) == 0
     assert "\n".join(lines) in capsys.readouterr().out
