@@ -216,23 +216,23 @@ def reference_policy(action, action_dim: int, seed: int = 0):
     return ConstantPolicy(action)
 
 
-def baseline(run_dir: Path, action=None, seed: int = 0) -> dict:
+def baseline(run_dir: Path, action=None, seed: int = 0, names=tuple(c2rl.EVAL_SEED_OFFSETS)) -> dict:
     """A constant action (or, action None, uniform random actions) on a run's own evaluation
     episodes -> {row name: (env steps, the run's evaluation returns, the policy's)}: the same
     environments (cfg.seed + c2rl.EVAL_SEED_OFFSETS), cfg.eval_episodes episodes per evaluation,
     so the same initial states (targets, poses) one by one; physics only, no frames (a background
-    changes the pixels, never the physics)."""
+    changes the pixels, never the physics); of the rows among `names` the run has."""
     if not 0 <= seed < 2 ** 31:
         raise ValueError(f"--seed must be in [0, 2^31), got {seed}")
     run = read_run(run_dir)
     if not len(run["returns"]):
         raise ValueError(f"{run_dir} has no evaluation yet: nothing to set a baseline beside")
-    names = {f.name for f in c2rl.dataclasses.fields(c2rl.Config)}
-    cfg = c2rl.Config(**{k: v for k, v in run["config"].items() if k in names})
+    fields = {f.name for f in c2rl.dataclasses.fields(c2rl.Config)}
+    cfg = c2rl.Config(**{k: v for k, v in run["config"].items() if k in fields})
     rows = {"eval_return": run["returns"], "eval_return_train": run["returns_train"]}
     curves = {}
     for name, offset in c2rl.EVAL_SEED_OFFSETS.items():
-        if not np.any(np.isfinite(rows[name])):
+        if name not in names or not np.any(np.isfinite(rows[name])):
             continue  # not evaluated on the training videos
         env = c2rl.DMCEnv.from_config(cfg, None, offset)
         act = reference_policy(action, env.action_dim, seed)
@@ -802,7 +802,7 @@ ANCHORS_100K = {"cartpole_swingup": ((139, 74), 326), "reacher_easy": ((125, 39)
 def random_curves(run_dirs: list[Path], seed: int = 0) -> dict:
     """{run directory: the return of uniform random actions on each of its held-out evaluations'
     own episodes} (baseline(), physics only)."""
-    return {Path(d): baseline(Path(d), None, seed)["eval_return"][2] for d in run_dirs
+    return {Path(d): baseline(Path(d), None, seed, ("eval_return",))["eval_return"][2] for d in run_dirs
             if len(read_run(d)["returns"])}  # a run not evaluated yet has nothing to compare with
 
 

@@ -2553,6 +2553,7 @@ def test_baseline_plays_the_runs_own_evaluation_episodes(tmp_path, monkeypatch, 
     assert not np.allclose(experiments.baseline(Path(logdir), [1, 1])["eval_return"][2], evals)
     random = experiments.baseline(Path(logdir))["eval_return"][2]
     assert random.shape == (4,) and np.all(np.isfinite(random))
+    np.testing.assert_array_equal(experiments.random_curves([Path(logdir)])[Path(logdir)], random)
     assert experiments.main(["baseline", logdir, "--action", "-1", "0.5"]) == 0
     assert "beside --action -1 0.5 on the same episodes" in capsys.readouterr().out
     for bad in (["-1"], ["2", "0"], ["nan", "nan"]):
@@ -2733,7 +2734,7 @@ def test_evidence_table_beside_random_actions_and_the_published_anchors(tmp_path
                                                    "steps": 200, "background": background}, rows)
     dirs = sorted(tmp_path.iterdir())
 
-    def fake_baseline(run_dir, action, seed):  # random actions: 1, 2, 4 + the run's seed on its 3 evaluations
+    def fake_baseline(run_dir, action, seed, names):  # random actions: 1, 2, 4 + the run's seed on its 3 evaluations
         run_seed = json.loads((Path(run_dir) / "config.json").read_text())["seed"]
         return {"eval_return": (np.array([0, 100, 200]), None, np.array([1.0, 2, 4]) + run_seed)}
     monkeypatch.setattr(experiments, "baseline", fake_baseline)
