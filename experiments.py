@@ -896,11 +896,11 @@ def iqm(x) -> float:
     return float(stats.trim_mean(np.asarray(x, float).ravel(), 0.25))
 
 
-def stratified_bootstrap(by_task: list, statistic, level: float = 0.95, resamples: int = 10000,
-                         seed: int = 0) -> tuple[float, float]:
-    """The percentile interval of statistic(all runs) when each task's seeds are resampled with
-    replacement within that task (scipy's bootstrap over one sample per task); a task of one seed
-    contributes its one run to every resample."""
+def stratified_bootstrap(by_task: list, statistic, level: float = 0.95, resamples: int = 10000, seed: int = 0):
+    """The percentile interval (low, high) of statistic(all runs, axis) when each task's seeds are
+    resampled with replacement within that task (scipy's bootstrap over one sample per task); a
+    task of one seed contributes its one run to every resample. A statistic of several values
+    (the profile's) puts them first and gets an interval for each."""
     import warnings
     from scipy import stats
     stat = lambda *xs, axis=-1: statistic(np.concatenate(xs, axis=axis), axis=axis)
@@ -909,7 +909,7 @@ def stratified_bootstrap(by_task: list, statistic, level: float = 0.95, resample
         warnings.simplefilter("ignore", stats.DegenerateDataWarning)  # all seeds of every task equal: the point
         r = stats.bootstrap(samples, stat, n_resamples=resamples, confidence_level=level, method="percentile",
                             rng=np.random.default_rng(seed))
-    return float(r.confidence_interval.low), float(r.confidence_interval.high)
+    return r.confidence_interval.low, r.confidence_interval.high
 
 
 MAX_RETURN = 1000.0  # a DMC episode: 1000 env steps of reward in [0, 1]
@@ -943,10 +943,11 @@ def aggregate_table(run_dirs: list[Path]) -> str:
     return "\n".join(lines) if len(lines) > 2 else ""
 
 
-def fraction_above(scores, taus) -> np.ndarray:
-    """The performance profile: for each τ the fraction of runs whose normalised score exceeds τ."""
-    scores = np.asarray(scores, float).ravel()
-    return (scores[None, :] > np.asarray(taus, float)[:, None]).mean(1)
+def fraction_above(scores, taus, axis: int = -1) -> np.ndarray:
+    """The performance profile: for each τ the fraction of runs (along `axis`) whose normalised
+    score exceeds τ -> [len(taus), the other axes of scores]."""
+    x = np.moveaxis(np.asarray(scores, float), axis, -1)
+    return np.moveaxis((x[..., None, :] > np.asarray(taus, float)[:, None]).mean(-1), -1, 0)
 
 
 def profile_figure(run_dirs: list[Path], out: Path) -> Path:
@@ -965,11 +966,10 @@ def profile_figure(run_dirs: list[Path], out: Path) -> Path:
     for (bg, method, beta), tasks in sorted(groups.items(), key=str):
         by_task = [tasks[t] for t in sorted(tasks)]
         runs = np.concatenate(by_task)
-        bands = np.array([stratified_bootstrap(by_task, lambda x, axis, t=t: (x > t).mean(axis=axis), resamples=2000)
-                          for t in taus])
+        low, high = stratified_bootstrap(by_task, lambda x, axis: fraction_above(x, taus, axis))
         name = f"{method}{'' if beta is None else f' β={beta:g}'}, {bg} ({len(tasks)} tasks, {len(runs)} runs)"
         line, = ax.plot(taus, fraction_above(runs, taus), label=name)
-        ax.fill_between(taus, bands[:, 0], bands[:, 1], color=line.get_color(), alpha=0.2)
+        ax.fill_between(taus, low, high, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("normalised score τ (return / 1000)")
     ax.set_ylabel("fraction of runs with score > τ")
     ax.set_ylim(0, 1.02)

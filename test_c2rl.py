@@ -2767,6 +2767,12 @@ def test_iqm_and_its_stratified_bootstrap_interval(tmp_path):
     assert low < experiments.iqm(np.concatenate(spread)) < high
     assert (low, high) == experiments.stratified_bootstrap(spread, trimmed, resamples=2000)  # seeded
     np.testing.assert_allclose(experiments.fraction_above([0.1, 0.5, 0.5, 0.9], [0.0, 0.5, 0.95]), [1.0, 0.25, 0.0])
+    taus = np.linspace(0, 1, 11)
+    low, high = experiments.stratified_bootstrap(spread, lambda v, axis: experiments.fraction_above(v, taus, axis),
+                                                 resamples=500)  # the whole profile's band at once ...
+    for i in (3, 5):  # ... the same as each point's own
+        one = experiments.stratified_bootstrap(spread, lambda v, axis: (v > taus[i]).mean(axis=axis), resamples=500)
+        assert (low[i], high[i]) == pytest.approx(one)
     for t, task in enumerate(("cartpole_swingup", "reacher_easy", "walker_walk")):
         for seed in (0, 1):
             write_run(tmp_path / f"{task}{seed}", {"task": task, "method": "c2rl", "beta": 1.5, "seed": seed, "steps": 200},
