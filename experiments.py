@@ -762,12 +762,20 @@ def versions_note(run_dirs: list[Path]) -> str:
 def summary_text(run_dirs: list[Path], horizons=(), random: dict | None = None) -> str:
     """summary.md: the table over seeds, C2RL − CVRL, the aggregate over tasks, the tables at each
     of `horizons` env steps, the table of runs, and where the runs' recorded versions differ; with
-    `random` (random_curves), the table of evidence beside random actions and the anchors first."""
+    `random` (random_curves), the table of evidence beside random actions and the anchors first.
+    A table with no row yet (no finished run, no pair of methods) is left out."""
     parts = (evidence_table(run_dirs, random) if random is not None else "", summary_table(run_dirs),
              comparison_table(run_dirs), aggregate_table(run_dirs),
              horizon_table(run_dirs, horizons, random) if horizons else "", runs_table(run_dirs),
              versions_note(run_dirs))
-    return "\n\n".join(p for p in parts if p)
+    blocks = [b for part in parts for b in part.split("\n\n")]
+    return "\n\n".join(b for b in blocks if b.strip() and not is_empty_table(b))
+
+
+def is_empty_table(block: str) -> bool:
+    """A markdown table with its header and no row (nothing of its kind to show yet)."""
+    lines = block.strip().splitlines()
+    return len(lines) == 2 and lines[0].startswith("|") and set(lines[1]) <= set("|-")
 
 
 def difference_cells(a, b) -> str:

@@ -2723,6 +2723,9 @@ def test_horizon_table_takes_each_run_as_it_stood_at_each_horizon(tmp_path):
     assert experiments.difference_cells(at300, cvrl300) in diff
     assert experiments.difference_cells(eff300, [np.mean(curves[("cvrl", s)]) for s in (0, 1)]) in diff
     assert not any("| 400 |" in l for l in experiments.horizon_table(dirs, [400]).splitlines())  # nobody there yet
+    text = experiments.summary_text(dirs, [200, 300])  # no run finished: only the horizons' tables and the note
+    assert experiments.horizon_table(dirs, [200, 300]) in text and "Left out, unfinished: c2rl0 (350 of 500" in text
+    assert "score (last 3) | 95% CI | best |" not in text and text.count("| task |") == 2
 
 
 def test_evidence_table_beside_random_actions_and_the_published_anchors(tmp_path, monkeypatch, capsys):
