@@ -920,14 +920,13 @@ def stratified_bootstrap(by_task: list, statistic, level: float = 0.95, resample
     return r.confidence_interval.low, r.confidence_interval.high
 
 
-MAX_RETURN = 1000.0  # a DMC episode: 1000 env steps of reward in [0, 1]
-
-
 def normalised_scores(run_dirs: list[Path]) -> dict:
-    """{(background, method, β): {task: [score / MAX_RETURN of each finished run]}}."""
+    """{(background, method, β): {task: [the score of each finished run / its episode's most]}}: a
+    DMC reward is in [0, 1] per env step, so an episode's most is its time_limit (1000)."""
     out = defaultdict(dict)
+    most = lambda r: r["config"].get("time_limit", c2rl.Config.time_limit)
     for (task, bg, method, beta), runs in summary_groups(run_dirs).items():
-        out[(bg, method, beta)][task] = [score(r["returns"]) / MAX_RETURN for r in runs]
+        out[(bg, method, beta)][task] = [score(r["returns"]) / most(r) for r in runs]
     return out
 
 
@@ -978,7 +977,7 @@ def profile_figure(run_dirs: list[Path], out: Path) -> Path:
         name = f"{method}{'' if beta is None else f' β={beta:g}'}, {bg} ({len(tasks)} tasks, {len(runs)} runs)"
         line, = ax.plot(taus, fraction_above(runs, taus), label=name)
         ax.fill_between(taus, low, high, color=line.get_color(), alpha=0.2)
-    ax.set_xlabel("normalised score τ (return / 1000)")
+    ax.set_xlabel("normalised score τ (return / episode length)")
     ax.set_ylabel("fraction of runs with score > τ")
     ax.set_ylim(0, 1.02)
     ax.grid(alpha=0.3)

@@ -2779,16 +2779,20 @@ def test_iqm_and_its_stratified_bootstrap_interval(tmp_path):
     for t, task in enumerate(("cartpole_swingup", "reacher_easy", "walker_walk")):
         for seed in (0, 1):
             write_run(tmp_path / f"{task}{seed}", {"task": task, "method": "c2rl", "beta": 1.5, "seed": seed, "steps": 200},
-                      [{"env_steps": s, "eval_return": 100.0 * (t + 1) + 50 * seed} for s in (0, 100, 200)])
+                      [{"env_steps": s, "eval_return": 100.0 * (t + 1) ** 2 + 50 * seed} for s in (0, 100, 200)])
     dirs = sorted(tmp_path.iterdir())
     normalised = experiments.normalised_scores(dirs)[("standard", "c2rl", 1.5)]
-    assert normalised["walker_walk"] == [0.3, 0.35]  # return / 1000
+    assert normalised["walker_walk"] == [0.9, 0.95]  # return / 1000, the default episode's most
     row = experiments.aggregate_table(dirs).splitlines()[2]
     all_runs = np.concatenate(list(normalised.values()))
-    assert row.startswith(f"| standard | c2rl β=1.5 | 3 | 6 | {experiments.iqm(all_runs):.3f} | [")
+    assert experiments.iqm(all_runs) == pytest.approx((0.15 + 0.4 + 0.45 + 0.9) / 4)  # not the mean, 0.492
+    assert row.startswith("| standard | c2rl β=1.5 | 3 | 6 | 0.475 | [") and "| 0.492 | [" in row
     assert experiments.aggregate_table(dirs[:2]) == ""  # one task: nothing to aggregate
     assert experiments.main(["summary", *map(str, dirs), "--profile", str(tmp_path / "p.png")]) == 0
     assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+    (tmp_path / "walker_walk1" / "config.json").write_text(json.dumps(
+        {"task": "walker_walk", "method": "c2rl", "beta": 1.5, "seed": 1, "steps": 200, "time_limit": 500}))
+    assert experiments.normalised_scores(dirs)[("standard", "c2rl", 1.5)]["walker_walk"] == [0.9, 1.9]  # episodes of 500 env steps
 
 
 def test_analyze_a_run_that_never_trained_uses_the_range_of_its_episodes(tmp_path):
