@@ -153,10 +153,20 @@ def run_groups(run_dirs: list[str], names: list[str] | None = None, metrics=("ev
     return dict(groups)
 
 
+def random_beside(runs: list[dict]) -> list[dict]:
+    """Random actions on the held-out evaluation episodes of `runs`, as runs of one curve named
+    "random": one per distinct set of episodes (runs of one seed, whatever their method or
+    background, play the same ones), so a seed is counted once."""
+    episodes = lambda r: tuple(r["config"].get(k) for k in ("seed", "eval_episodes", "action_repeat", "time_limit"))
+    distinct = {episodes(r): r for r in runs if len(r["returns"])}
+    curves = random_curves([r["dir"] for r in distinct.values()])
+    return [{"curves": {"random": (r["steps"], curves[Path(r["dir"])])}} for r in distinct.values()]
+
+
 def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None = None,
-         metrics=("eval_return",)) -> Path:
+         metrics=("eval_return",), random: bool = False) -> Path:
     """One panel per task, one curve per run_groups entry and metric (a line style each): mean ±
-    std over seeds."""
+    std over seeds; with `random`, random actions on the same held-out episodes in grey."""
     check_out(out)
     groups = run_groups(run_dirs, names, metrics)
     import matplotlib
@@ -177,6 +187,12 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
                 line, = ax.plot(steps, mean, style, color=color, label=f"{key[1]}{what} ({n} seed{'s' * (n > 1)})")
                 color = line.get_color()
                 ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2)
+        if random:
+            chance = random_beside([r for k in groups if k[0] == task for r in groups[k]])
+            steps, mean, std = mean_std_curve(chance, "random")
+            ax.plot(steps, mean, color="0.5", lw=1, label=f"random actions, same episodes ({len(chance)} "
+                                                          f"seed{'s' * (len(chance) > 1)})")
+            ax.fill_between(steps, mean - std, mean + std, color="0.5", alpha=0.15)
         ax.set_title(task)
         ax.set_xlabel("environment steps")
         ax.set_ylabel("evaluation return" if metrics == ("eval_return",) else ", ".join(metrics))
@@ -1002,6 +1018,8 @@ def main(argv=None) -> int:
     p.add_argument("--metric", nargs="+", default=["eval_return"], metavar="NAME",
                    help="logged columns to draw, a line style each (e.g. actor_abs_mode actor_std; "
                         "eval_return eval_return_train)")
+    p.add_argument("--random", action="store_true",
+                   help="also random actions on the runs' own held-out evaluation episodes (physics only, minutes)")
     p = sub.add_parser("analyze", help="Eq. 15 similarities of a run's latent states")
     p.add_argument("run", help="run directory")
     p.add_argument("--out", default=None, help="histogram PNG (default: RUN/similarity.png)")
@@ -1045,7 +1063,7 @@ def main(argv=None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(passthrough)}")
     try:
         if args.command == "plot":
-            print(f"wrote {plot(args.runs, args.out, args.title, args.names, tuple(args.metric))}")
+            print(f"wrote {plot(args.runs, args.out, args.title, args.names, tuple(args.metric), args.random)}")
         elif args.command == "analyze":
             out = Path(args.out) if args.out else Path(args.run) / "similarity.png"
             r = analyze(Path(args.run), out, args.episodes)

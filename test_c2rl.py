@@ -2755,6 +2755,13 @@ def test_evidence_table_beside_random_actions_and_the_published_anchors(tmp_path
     assert next(l for l in lines if l.startswith("| reacher_easy")).endswith("| - | - |")  # anchors are standard-only
     assert experiments.main(["summary", *map(str, dirs), "--random"]) == 0
     assert "\n".join(lines) in capsys.readouterr().out
+    write_run(tmp_path / "cvrl0", {"task": "walker_walk", "method": "cvrl", "seed": 0, "steps": 200},
+              [{"env_steps": s, "eval_return": 5.0} for s in (0, 100, 200)])
+    walkers = [experiments.read_run(d) for d in [*dirs, tmp_path / "cvrl0"] if d.name.startswith(("walker", "cvrl"))]
+    chance = experiments.random_beside(walkers)  # seed 0's episodes are the same for both methods: counted once
+    assert sorted(c["curves"]["random"][1][0] for c in chance) == [1.0, 2.0, 3.0]
+    assert experiments.main(["plot", *map(str, dirs), str(tmp_path / "cvrl0"), "--random", "--out", str(tmp_path / "c.png")]) == 0
+    assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_iqm_and_its_stratified_bootstrap_interval(tmp_path):
