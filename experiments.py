@@ -153,16 +153,6 @@ def run_groups(run_dirs: list[str], names: list[str] | None = None, metrics=("ev
     return dict(groups)
 
 
-def random_beside(runs: list[dict]) -> list[dict]:
-    """Random actions on the held-out evaluation episodes of `runs`, as runs of one curve named
-    "random": one per distinct set of episodes (runs of one seed, whatever their method or
-    background, play the same ones), so a seed is counted once."""
-    episodes = lambda r: tuple(r["config"].get(k) for k in ("seed", "eval_episodes", "action_repeat", "time_limit"))
-    distinct = {episodes(r): r for r in runs if len(r["returns"])}
-    curves = random_curves([r["dir"] for r in distinct.values()])
-    return [{"curves": {"random": (r["steps"], curves[Path(r["dir"])])}} for r in distinct.values()]
-
-
 def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None = None,
          metrics=("eval_return",), random: bool = False) -> Path:
     """One panel per task, one curve per run_groups entry and metric (a line style each): mean ±
@@ -268,6 +258,37 @@ def baseline_table(curves: dict, action=None) -> str:
         lines += ["", f"score (last 3): run {score(run_returns):.1f}, policy {score(policy_returns):.1f}; "
                       f"mean |run − policy| {np.mean(np.abs(run_returns - policy_returns)):.1f}", ""]
     return "\n".join(lines).rstrip()
+
+
+def same_episodes(run: dict) -> tuple:
+    """What fixes a run's held-out evaluation episodes: runs equal in it (of either method, on any
+    background: the background changes pixels, not physics) play the same episodes, evaluation
+    after evaluation, so a shorter one's are a prefix of a longer one's."""
+    return (run["config"]["task"], *(run["config"].get(k) for k in ("seed", "eval_episodes", "action_repeat", "time_limit")))
+
+
+def random_curves(run_dirs: list[Path], seed: int = 0) -> dict:
+    """{run directory: the return of uniform random actions on each of its held-out evaluations'
+    own episodes} (baseline(), physics only), played once per set of same_episodes."""
+    runs = [r for r in map(read_run, run_dirs) if len(r["returns"])]  # not evaluated yet: nothing to compare
+    longest = {}
+    for r in runs:
+        if len(r["returns"]) > len(longest.get(same_episodes(r), {"returns": ()})["returns"]):
+            longest[same_episodes(r)] = r
+    played = {k: baseline(r["dir"], None, seed, ("eval_return",))["eval_return"][2] for k, r in longest.items()}
+    return {r["dir"]: played[same_episodes(r)][:len(r["returns"])] for r in runs}
+
+
+def random_beside(runs: list[dict]) -> list[dict]:
+    """Random actions on the held-out evaluation episodes of `runs`, as runs of one curve named
+    "random": one per set of same_episodes (the methods of one seed play the same ones), so a seed
+    is counted once, over its longest run's evaluations."""
+    curves = random_curves([r["dir"] for r in runs])
+    longest = {}
+    for r in (r for r in runs if r["dir"] in curves):
+        if len(r["returns"]) > len(longest.get(same_episodes(r), {"returns": ()})["returns"]):
+            longest[same_episodes(r)] = r
+    return [{"curves": {"random": (r["steps"], curves[r["dir"]])}} for r in longest.values()]
 
 
 # --- Eq. 15: similarity of latent states ------------------------------------------------------
@@ -821,13 +842,6 @@ def comparison_table(run_dirs: list[Path]) -> str:
 ANCHORS_100K = {"cartpole_swingup": ((139, 74), 326), "reacher_easy": ((125, 39), 314),
                 "walker_walk": ((137, 58), 277), "cheetah_run": ((128, 51), 235),
                 "finger_spin": ((8, 8), 341), "ball_in_cup_catch": ((73, 91), 246)}
-
-
-def random_curves(run_dirs: list[Path], seed: int = 0) -> dict:
-    """{run directory: the return of uniform random actions on each of its held-out evaluations'
-    own episodes} (baseline(), physics only)."""
-    return {Path(d): baseline(Path(d), None, seed, ("eval_return",))["eval_return"][2] for d in run_dirs
-            if len(read_run(d)["returns"])}  # a run not evaluated yet has nothing to compare with
 
 
 def evidence_table(run_dirs: list[Path], random: dict | None = None) -> str:

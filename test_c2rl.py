@@ -2737,7 +2737,10 @@ def test_evidence_table_beside_random_actions_and_the_published_anchors(tmp_path
                                                    "steps": 200, "background": background}, rows)
     dirs = sorted(tmp_path.iterdir())
 
+    played = []
+
     def fake_baseline(run_dir, action, seed, names):  # random actions: 1, 2, 4 + the run's seed on its 3 evaluations
+        played.append(Path(run_dir).name)
         run_seed = json.loads((Path(run_dir) / "config.json").read_text())["seed"]
         return {"eval_return": (np.array([0, 100, 200]), None, np.array([1.0, 2, 4]) + run_seed)}
     monkeypatch.setattr(experiments, "baseline", fake_baseline)
@@ -2756,7 +2759,11 @@ def test_evidence_table_beside_random_actions_and_the_published_anchors(tmp_path
     assert experiments.main(["summary", *map(str, dirs), "--random"]) == 0
     assert "\n".join(lines) in capsys.readouterr().out
     write_run(tmp_path / "cvrl0", {"task": "walker_walk", "method": "cvrl", "seed": 0, "steps": 200},
-              [{"env_steps": s, "eval_return": 5.0} for s in (0, 100, 200)])
+              [{"env_steps": s, "eval_return": 5.0} for s in (0, 100)])  # seed 0's episodes, one evaluation fewer
+    played.clear()
+    both = experiments.random_curves([tmp_path / "cvrl0", tmp_path / "walker_walk0"])
+    assert played == ["walker_walk0"]  # played once, on the longer run's evaluations ...
+    np.testing.assert_array_equal(both[tmp_path / "cvrl0"], [1.0, 2.0])  # ... the shorter run's are their prefix
     walkers = [experiments.read_run(d) for d in [*dirs, tmp_path / "cvrl0"] if d.name.startswith(("walker", "cvrl"))]
     chance = experiments.random_beside(walkers)  # seed 0's episodes are the same for both methods: counted once
     assert sorted(c["curves"]["random"][1][0] for c in chance) == [1.0, 2.0, 3.0]
