@@ -927,11 +927,11 @@ def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) ->
 
 # --- aggregates over tasks: interquartile mean and performance profile (Agarwal et al., 2021) ----
 
-def iqm(x) -> float:
-    """The interquartile mean: the mean of the middle half, a quarter of the values cut from each
-    end (scipy's trim_mean, as rliable computes it)."""
+def iqm(x, axis=None):
+    """The interquartile mean (of all values, or along `axis`): the mean of the middle half, a
+    quarter of the values cut from each end (scipy's trim_mean, as rliable computes it)."""
     from scipy import stats
-    return float(stats.trim_mean(np.asarray(x, float).ravel(), 0.25))
+    return stats.trim_mean(np.asarray(x, float), 0.25, axis=axis)
 
 
 def stratified_bootstrap(by_task: list, statistic, level: float = 0.95, resamples: int = 10000, seed: int = 0):
@@ -963,8 +963,6 @@ def normalised_scores(run_dirs: list[Path]) -> dict:
 def aggregate_table(run_dirs: list[Path]) -> str:
     """Per background and method over two or more tasks: the IQM and the mean of the normalised
     scores of all runs, each with its stratified-bootstrap 95% interval; "" with fewer tasks."""
-    from scipy import stats
-    trimmed = lambda x, axis: stats.trim_mean(x, 0.25, axis=axis)
     lines = ["| background | method | tasks | runs | IQM normalised score | 95% CI (stratified bootstrap) | "
              "mean normalised score | 95% CI |", "|-|-|-|-|-|-|-|-|"]
     for (bg, method, beta), tasks in sorted(normalised_scores(run_dirs).items(), key=str):
@@ -973,7 +971,7 @@ def aggregate_table(run_dirs: list[Path]) -> str:
         by_task = [tasks[t] for t in sorted(tasks)]
         runs = np.concatenate(by_task)
         cells = []
-        for point, statistic in ((iqm(runs), trimmed), (float(runs.mean()), lambda x, axis: np.mean(x, axis=axis))):
+        for point, statistic in ((iqm(runs), iqm), (runs.mean(), np.mean)):
             cells.append(f"{point:.3f} | [{{:.3f}}, {{:.3f}}]".format(*stratified_bootstrap(by_task, statistic)))
         name = method + ("" if beta is None else f" β={beta:g}")
         lines.append(f"| {bg} | {name} | {len(tasks)} | {len(runs)} | {cells[0]} | {cells[1]} |")

@@ -2772,17 +2772,15 @@ def test_evidence_table_beside_random_actions_and_the_published_anchors(tmp_path
 
 
 def test_iqm_and_its_stratified_bootstrap_interval(tmp_path):
-    from scipy import stats
     x = np.arange(18.0) ** 2
     assert experiments.iqm(x) == pytest.approx(np.sort(x)[4:14].mean())  # 18 runs: 4 cut from each end
-    trimmed = lambda v, axis: stats.trim_mean(v, 0.25, axis=axis)
     same_seeds = [np.full(3, v) for v in (0.1, 0.4, 0.9, 0.2, 0.6, 0.3)]  # seeds agree within every task ...
-    low, high = experiments.stratified_bootstrap(same_seeds, trimmed, resamples=500)
+    low, high = experiments.stratified_bootstrap(same_seeds, experiments.iqm, resamples=500)
     assert low == high == pytest.approx(experiments.iqm(np.concatenate(same_seeds)))  # ... so resampling within tasks cannot move it
     spread = [np.array([0.1, 0.2, 0.3]) + 0.1 * t for t in range(6)]
-    low, high = experiments.stratified_bootstrap(spread, trimmed, resamples=2000)
+    low, high = experiments.stratified_bootstrap(spread, experiments.iqm, resamples=2000)
     assert low < experiments.iqm(np.concatenate(spread)) < high
-    assert (low, high) == experiments.stratified_bootstrap(spread, trimmed, resamples=2000)  # seeded
+    assert (low, high) == experiments.stratified_bootstrap(spread, experiments.iqm, resamples=2000)  # seeded
     np.testing.assert_allclose(experiments.fraction_above([0.1, 0.5, 0.5, 0.9], [0.0, 0.5, 0.95]), [1.0, 0.25, 0.0])
     taus = np.linspace(0, 1, 11)
     low, high = experiments.stratified_bootstrap(spread, lambda v, axis: experiments.fraction_above(v, taus, axis),
