@@ -267,15 +267,22 @@ def same_episodes(run: dict) -> tuple:
     return (run["config"]["task"], *(run["config"].get(k) for k in ("seed", "eval_episodes", "action_repeat", "time_limit")))
 
 
-def random_curves(run_dirs: list[Path], seed: int = 0) -> dict:
-    """{run directory: the return of uniform random actions on each of its held-out evaluations'
-    own episodes} (baseline(), physics only), played once per set of same_episodes."""
-    runs = [r for r in map(read_run, run_dirs) if len(r["returns"])]  # not evaluated yet: nothing to compare
+def longest_per_episodes(runs: list[dict]) -> dict:
+    """{same_episodes: the run of those episodes with the most evaluations} of the evaluated runs."""
     longest = {}
-    for r in runs:
+    for r in (r for r in runs if len(r["returns"])):
         if len(r["returns"]) > len(longest.get(same_episodes(r), {"returns": ()})["returns"]):
             longest[same_episodes(r)] = r
-    played = {k: baseline(r["dir"], None, seed, ("eval_return",))["eval_return"][2] for k, r in longest.items()}
+    return longest
+
+
+def random_curves(run_dirs: list[Path], seed: int = 0) -> dict:
+    """{run directory: the return of uniform random actions on each of its held-out evaluations'
+    own episodes} (baseline(), physics only), played once per set of same_episodes; a run not
+    evaluated yet is left out."""
+    runs = [r for r in map(read_run, run_dirs) if len(r["returns"])]
+    played = {k: baseline(r["dir"], None, seed, ("eval_return",))["eval_return"][2]
+              for k, r in longest_per_episodes(runs).items()}
     return {r["dir"]: played[same_episodes(r)][:len(r["returns"])] for r in runs}
 
 
@@ -284,11 +291,7 @@ def random_beside(runs: list[dict]) -> list[dict]:
     "random": one per set of same_episodes (the methods of one seed play the same ones), so a seed
     is counted once, over its longest run's evaluations."""
     curves = random_curves([r["dir"] for r in runs])
-    longest = {}
-    for r in (r for r in runs if r["dir"] in curves):
-        if len(r["returns"]) > len(longest.get(same_episodes(r), {"returns": ()})["returns"]):
-            longest[same_episodes(r)] = r
-    return [{"curves": {"random": (r["steps"], curves[r["dir"]])}} for r in longest.values()]
+    return [{"curves": {"random": (r["steps"], curves[r["dir"]])}} for r in longest_per_episodes(runs).values()]
 
 
 # --- Eq. 15: similarity of latent states ------------------------------------------------------
