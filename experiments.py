@@ -1,8 +1,8 @@
 """The paper's experiments as commands, around c2rl.py (which this file imports and never re-implements).
 
-    python experiments.py plot RUN_DIR... [--out curves.png] [--metric NAME...]
+    python experiments.py plot RUN_DIR... [--out curves.png] [--metric NAME...] [--random]
         evaluation return (or any logged column) vs env steps, mean ± std over seeds, one line
-        per task/method/β (Fig. 3-5)
+        per task/method/β (Fig. 3-5); random actions on the same episodes beside them
     python experiments.py analyze RUN_DIR
         Eq. 15: cosine similarity of posterior latent states for DSCL positive pairs (same
         discretized limited return, different episodes) and negative pairs (Fig. 5a); table + PNG
@@ -12,7 +12,7 @@
     python experiments.py baseline RUN_DIR [--action -1 -1]
         uniform random actions or a constant action on the run's own evaluation episodes (same seeds, same initial
         states), beside the run's evaluations: is a flat run a constant action?
-    python experiments.py summary RUN_DIR... [--out summary.md] [--horizons 100000 200000 ...] [--profile P.png]
+    python experiments.py summary RUN_DIR... [--out summary.md] [--horizons 100000 ...] [--profile P.png] [--random]
         the tables a sweep writes, for any run directories: score (mean of the last three
         evaluations) mean ± std and 95% interval over seeds, C2RL − CVRL, one row per run; over
         two or more tasks the interquartile mean of normalised scores with a stratified-bootstrap
