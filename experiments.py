@@ -16,7 +16,8 @@
         the tables a sweep writes, for any run directories: score (mean of the last three
         evaluations) mean ± std and 95% interval over seeds, C2RL − CVRL, one row per run; over
         two or more tasks the interquartile mean of normalised scores with a stratified-bootstrap
-        interval and the performance profile; each method as it stood at each horizon
+        interval and the performance profile; each method as it stood at each horizon; random
+        actions on the runs' own episodes and published 100k scores beside them
     python experiments.py sweep --tasks T... --methods c2rl cvrl --betas 0 0.5 1.5 3 --seeds 0 1 2
                                 [--parallel N | --ray ADDRESS|local] [--logdir ROOT] [c2rl.py flags]
         the grid, one run directory each; finished runs are skipped, interrupted ones resumed;
