@@ -17,7 +17,8 @@
         evaluations) mean ± std and 95% interval over seeds, C2RL − CVRL, one row per run; over
         two or more tasks the interquartile mean of normalised scores with a stratified-bootstrap
         interval and the performance profile; each method as it stood at each horizon; random
-        actions on the runs' own episodes and published 100k scores beside them
+        actions on the runs' own episodes and published 100k scores beside them; what each run's
+        actor and reward head did between the horizons, from its training rows
     python experiments.py sweep --tasks T... --methods c2rl cvrl --betas 0 0.5 1.5 3 --seeds 0 1 2
                                 [--parallel N | --ray ADDRESS|local] [--logdir ROOT] [c2rl.py flags]
         the grid, one run directory each; finished runs are skipped, interrupted ones resumed;
@@ -802,13 +803,14 @@ def versions_note(run_dirs: list[Path]) -> str:
 
 def summary_text(run_dirs: list[Path], horizons=(), random: dict | None = None) -> str:
     """summary.md: the table over seeds, C2RL − CVRL, the aggregate over tasks, the tables at each
-    of `horizons` env steps, the table of runs, and where the runs' recorded versions differ; with
+    of `horizons` env steps, the table of runs, what each run did between the horizons
+    (behaviour_table), and where the runs' recorded versions differ; with
     `random` (random_curves), the table of evidence beside random actions and the anchors first.
     A table with no row yet (no finished run, no pair of methods) is left out."""
     parts = (evidence_table(run_dirs, random) if random is not None else "", summary_table(run_dirs),
              comparison_table(run_dirs), aggregate_table(run_dirs),
              horizon_table(run_dirs, horizons, random) if horizons else "", runs_table(run_dirs),
-             versions_note(run_dirs))
+             behaviour_table(run_dirs, horizons, random), versions_note(run_dirs))
     blocks = [b for part in parts for b in part.split("\n\n")]
     return "\n\n".join(b for b in blocks if b.strip() and not is_empty_table(b))
 
@@ -927,6 +929,73 @@ def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) ->
             cells = [difference_cells([p[n] for p in a], [p[n] for p in b]) for n in ("score", "efficiency")]
             lines.append(f"| {task} | {bg} | {h} | {len(a)}, {len(b)} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines)
+
+EDGE = 0.95  # |tanh μ| at or above it: the actor's mode sits at the action box's edge (README: Reading a flat run)
+
+
+def steps_label(steps: float) -> str:
+    """100000 -> "100k"; a count of env steps that is not whole thousands as it is."""
+    steps = int(steps)
+    return f"{steps // 1000}k" if steps and steps % 1000 == 0 else str(steps)
+
+
+def edge_note(run: dict) -> str:
+    """When the run's actor reached the edge of the action box (its first training row with
+    actor_abs_mode >= EDGE) and whether it left it: the first row of a last stretch below EDGE
+    that lasts to the run's last row; "" without actor rows."""
+    steps, modes = run["curves"]["actor_abs_mode"]
+    name = run["dir"].name
+    if not len(modes):
+        return ""
+    at = modes >= EDGE
+    if not at.any():
+        return f"- {name}: never at the edge (|tanh μ| ≥ {EDGE}; at most {modes.max():.2f})"
+    text = f"- {name}: at the edge (|tanh μ| ≥ {EDGE}) from {steps[at.argmax()]:.0f} env steps; "
+    if at[-1]:
+        return text + f"on it at the last row ({steps[-1]:.0f} env steps: {modes[-1]:.2f})"
+    left = len(at) - np.flatnonzero(at[::-1])[0]  # the first row after the last one at the edge
+    return text + f"left it at {steps[left]:.0f} env steps and stayed below it to the last row ({steps[-1]:.0f})"
+
+
+def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = None) -> str:
+    """What each run did between successive `horizons` (without them, from 0 to its --steps), from
+    its training rows: its actor's |tanh μ| (actor_abs_mode: range, rows at the edge), the least
+    share of imagined actions beyond |a| > 0.99, the share of collected actions beyond it, the reward
+    head's squared error on the training batches (2 (loss_reward − ½ log 2π): the loss is the
+    unit-variance Gaussian's negative log-likelihood), and of its evaluations in the window the
+    held-out score's lead over random actions on the same episodes (given `random`, random_curves)
+    and the training videos' lead over the held-out video; a window not yet reached ends at the
+    run's last row, marked "so far". Then, per run, edge_note. Runs without training rows are left out."""
+    lines = ["| run | env steps | actor \\|tanh μ\\| (range) | rows at the edge (≥ 0.95) | imagined actions beyond "
+             "\\|a\\| > 0.99 (least) | collected actions beyond \\|a\\| > 0.99 | reward head's squared error | "
+             "held-out − random actions (mean over evaluations) | training videos − held-out |",
+             "|-|-|-|-|-|-|-|-|-|"]
+    notes = []
+    column = lambda run, name, low, high: (lambda s, v: v[(s > low) & (s <= high)])(*run["curves"][name])
+    for run in (read_run(d, ("actor_abs_mode", "actor_saturated", "action_saturated", "loss_reward")) for d in run_dirs):
+        if not len(run["curves"]["actor_abs_mode"][1]):
+            continue
+        ends = sorted(horizons) or [run["config"].get("steps", run["env_steps"])]
+        chance = None if random is None or run["dir"] not in random else np.asarray(random[run["dir"]], float)
+        for low, high in zip([-1, *ends], ends):
+            if run["env_steps"] <= max(low, 0):
+                break
+            end = min(high, run["env_steps"])
+            modes, least = column(run, "actor_abs_mode", low, high), column(run, "actor_saturated", low, high)
+            collected, reward = column(run, "action_saturated", low, high), column(run, "loss_reward", low, high)
+            evals = (run["steps"] > low) & (run["steps"] <= high)
+            held, train = run["returns"][evals], run["returns_train"][evals]
+            lead = lambda x, word: f"{x.mean():+.1f} ({int((x < 0).sum())} of {len(x)} {word})" if len(x) and np.all(np.isfinite(x)) else "-"
+            rand = chance[:len(run["returns"])][evals[:len(chance)]] if chance is not None else np.array([])
+            cells = [f"{modes.min():.2f}–{modes.max():.2f}" if len(modes) else "-",
+                     f"{int((modes >= EDGE).sum())} of {len(modes)}" if len(modes) else "-",
+                     f"{least.min():.2f}" if len(least) else "-", f"{collected.mean():.2f}" if len(collected) else "-",
+                     f"{2 * (reward - 0.5 * math.log(2 * math.pi)).mean():.3f}" if len(reward) else "-",
+                     lead(held[:len(rand)] - rand, "below") if len(rand) == len(held) else "-", lead(train - held, "behind")]
+            window = f"{steps_label(max(low, 0))}–{steps_label(end)}" + (" (so far)" if end < high else "")
+            lines.append(f"| {run['dir'].name} | {window} | " + " | ".join(cells) + " |")
+        notes.append(edge_note(run))
+    return "\n".join(lines) + ("\n\n" + "\n".join(notes) if notes else "")
 
 
 # --- aggregates over tasks: interquartile mean and performance profile (Agarwal et al., 2021) ----

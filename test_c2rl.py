@@ -2728,6 +2728,47 @@ def test_horizon_table_takes_each_run_as_it_stood_at_each_horizon(tmp_path):
     assert "score (last 3) | 95% CI | best |" not in text and text.count("| task |") == 2
 
 
+def test_behaviour_table_says_what_each_run_did_window_by_window(tmp_path):
+    # evaluations every 100 env steps to 600, a training phase's row between each two
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+    modes, errors = [0.5, 0.97, 0.99, 0.96, 0.6, 0.4], [0.4, 0.2, 0.2, 0.1, 0.1, 0.1]
+    held_out = [10.0, 20, 30, 40, 50, 60, 70]
+    ahead = [0.0, 5, -5, 10, 10, 10, 10]  # the training videos' lead over the held-out video
+    rows = []
+    for i, v in enumerate(held_out):
+        rows.append({"env_steps": 100 * i, "eval_return": v, "eval_return_train": v + ahead[i]})
+        if i < len(modes):
+            rows.append({"env_steps": 100 * i + 50, "actor_abs_mode": modes[i], "actor_saturated": modes[i] / 2,
+                         "loss_reward": half_log_2pi + errors[i] / 2, "action_saturated": 0.1 * i})
+    cfg = {"task": "cartpole_swingup", "method": "c2rl", "beta": 1.5, "seed": 0, "steps": 600, "background": "natural"}
+    write_run(tmp_path / "left", cfg, rows)
+    write_run(tmp_path / "stays", {**cfg, "seed": 1}, [{"env_steps": 0, "eval_return": 5.0},
+              {"env_steps": 50, "actor_abs_mode": 0.9}, {"env_steps": 150, "actor_abs_mode": 0.99},
+              {"env_steps": 300, "actor_abs_mode": 0.98}, {"env_steps": 350, "actor_abs_mode": 0.7},
+              {"env_steps": 450, "actor_abs_mode": 0.95}])  # still running, at the edge again at its last row
+    dirs = sorted(tmp_path.iterdir())
+    random = {tmp_path / "left": np.full(len(held_out), 14.0)}
+    text = experiments.behaviour_table(dirs, [300, 600], random)
+    cells = lambda run, window, text=text: [c.strip() for c in next(l for l in text.splitlines()
+                                                                    if l.startswith(f"| {run} | {window} |")).strip("|").split("|")]
+    first, second = cells("left", "0–300"), cells("left", "300–600")
+    assert first[2:5] == ["0.50–0.99", "2 of 3", "0.25"]  # |tanh μ| range, rows at the edge, least saturated
+    assert first[5] == f"{np.mean([0.0, 0.1, 0.2]):.2f}"  # collected actions beyond |a| > 0.99
+    assert first[6] == f"{np.mean(errors[:3]):.3f}"  # 2 (loss_reward − ½ log 2π): the reward head's squared error
+    assert first[7:] == ["+11.0 (1 of 4 below)", "+2.5 (1 of 4 behind)"]  # evaluations at 0, 100, 200, 300
+    assert second[2:4] == ["0.40–0.96", "1 of 3"] and second[6] == "0.100"
+    assert second[7:] == ["+46.0 (0 of 3 below)", "+10.0 (0 of 3 behind)"]  # 400, 500, 600 only
+    assert "- left: at the edge (|tanh μ| ≥ 0.95) from 150 env steps; left it at 450 env steps and stayed below it to the last row (550)" in text
+    assert cells("stays", "300–450 (so far)")[2:4] == ["0.70–0.95", "1 of 2"]  # a row at 300 is 0–300's
+    assert cells("stays", "0–300")[7:] == ["-", "-"]  # no random actions played, no training videos evaluated
+    assert "- stays: at the edge (|tanh μ| ≥ 0.95) from 150 env steps; on it at the last row (450 env steps: 0.95)" in text
+    whole = experiments.behaviour_table(dirs, [], random)  # no horizons: the whole run (to its --steps) is one window
+    assert cells("left", "0–600", whole)[3] == "3 of 6" and cells("stays", "0–450 (so far)", whole)[3] == "3 of 5"
+    assert whole == experiments.behaviour_table(dirs, [600], random)
+    write_run(tmp_path / "old", {**cfg, "seed": 2}, [{"env_steps": 0, "eval_return": 1.0}])
+    assert "old" not in experiments.behaviour_table(sorted(tmp_path.iterdir()), [300])  # no training rows: no row
+    assert experiments.behaviour_table(dirs, [300], random) in experiments.summary_text(dirs, [300], random)
+
 def test_evidence_table_beside_random_actions_and_the_published_anchors(tmp_path, monkeypatch, capsys):
     for task, background in (("walker_walk", "standard"), ("reacher_easy", "natural")):
         for seed in (1, 0, 2):
