@@ -2747,7 +2747,7 @@ def test_behaviour_table_says_what_each_run_did_window_by_window(tmp_path):
               {"env_steps": 300, "actor_abs_mode": 0.98}, {"env_steps": 350, "actor_abs_mode": 0.7},
               {"env_steps": 450, "actor_abs_mode": 0.95}])  # still running, at the edge again at its last row
     dirs = sorted(tmp_path.iterdir())
-    random = {tmp_path / "left": np.full(len(held_out), 14.0)}
+    random = {tmp_path / "left": 14.0 + np.arange(len(held_out))}  # evaluation by evaluation
     text = experiments.behaviour_table(dirs, [300, 600], random)
     cells = lambda run, window, text=text: [c.strip() for c in next(l for l in text.splitlines()
                                                                     if l.startswith(f"| {run} | {window} |")).strip("|").split("|")]
@@ -2755,9 +2755,9 @@ def test_behaviour_table_says_what_each_run_did_window_by_window(tmp_path):
     assert first[2:5] == ["0.50–0.99", "2 of 3", "0.25"]  # |tanh μ| range, rows at the edge, least saturated
     assert first[5] == f"{np.mean([0.0, 0.1, 0.2]):.2f}"  # collected actions beyond |a| > 0.99
     assert first[6] == f"{np.mean(errors[:3]):.3f}"  # 2 (loss_reward − ½ log 2π): the reward head's squared error
-    assert first[7:] == ["+11.0 (1 of 4 below)", "+2.5 (1 of 4 behind)"]  # evaluations at 0, 100, 200, 300
+    assert first[7:] == ["+9.5 (1 of 4 below)", "+2.5 (1 of 4 behind)"]  # evaluations at 0, 100, 200, 300
     assert second[2:4] == ["0.40–0.96", "1 of 3"] and second[6] == "0.100"
-    assert second[7:] == ["+46.0 (0 of 3 below)", "+10.0 (0 of 3 behind)"]  # 400, 500, 600 only
+    assert second[7:] == ["+41.0 (0 of 3 below)", "+10.0 (0 of 3 behind)"]  # 400, 500, 600 only
     assert "- left: at the edge (|tanh μ| ≥ 0.95) from 150 env steps; left it at 450 env steps and stayed below it to the last row (550)" in text
     assert cells("stays", "300–450 (so far)")[2:4] == ["0.70–0.95", "1 of 2"]  # a row at 300 is 0–300's
     assert cells("stays", "0–300")[7:] == ["-", "-"]  # no random actions played, no training videos evaluated
