@@ -930,6 +930,7 @@ def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) ->
             lines.append(f"| {task} | {bg} | {h} | {len(a)}, {len(b)} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines)
 
+
 EDGE = 0.95  # |tanh μ| at or above it: the actor's mode sits at the action box's edge (README: Reading a flat run)
 
 
@@ -966,7 +967,7 @@ def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = Non
     held-out score's lead over random actions on the same episodes (given `random`, random_curves)
     and the training videos' lead over the held-out video; a window not yet reached ends at the
     run's last row, marked "so far". Then, per run, edge_note. Runs without training rows are left out."""
-    lines = ["| run | env steps | actor \\|tanh μ\\| (range) | rows at the edge (≥ 0.95) | imagined actions beyond "
+    lines = [f"| run | env steps | actor \\|tanh μ\\| (range) | rows at the edge (≥ {EDGE}) | imagined actions beyond "
              "\\|a\\| > 0.99 (least) | collected actions beyond \\|a\\| > 0.99 | reward head's squared error | "
              "held-out − random actions (mean over evaluations) | training videos − held-out |",
              "|-|-|-|-|-|-|-|-|-|"]
