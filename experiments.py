@@ -987,12 +987,12 @@ def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = Non
             evals = (run["steps"] > low) & (run["steps"] <= high)
             held, train = run["returns"][evals], run["returns_train"][evals]
             lead = lambda x, word: f"{x.mean():+.1f} ({int((x < 0).sum())} of {len(x)} {word})" if len(x) and np.all(np.isfinite(x)) else "-"
-            rand = chance[:len(run["returns"])][evals[:len(chance)]] if chance is not None else np.array([])
+            rand = chance[evals[:len(chance)]] if chance is not None else np.array([])  # random_curves: a prefix
             cells = [f"{modes.min():.2f}–{modes.max():.2f}" if len(modes) else "-",
                      f"{int((modes >= EDGE).sum())} of {len(modes)}" if len(modes) else "-",
                      f"{least.min():.2f}" if len(least) else "-", f"{collected.mean():.2f}" if len(collected) else "-",
                      f"{2 * (reward - 0.5 * math.log(2 * math.pi)).mean():.3f}" if len(reward) else "-",
-                     lead(held[:len(rand)] - rand, "below") if len(rand) == len(held) else "-", lead(train - held, "behind")]
+                     lead(held - rand, "below") if len(rand) == len(held) else "-", lead(train - held, "behind")]
             window = f"{steps_label(max(low, 0))}–{steps_label(end)}" + (" (so far)" if end < high else "")
             lines.append(f"| {run['dir'].name} | {window} | " + " | ".join(cells) + " |")
         notes.append(edge_note(run))
