@@ -581,6 +581,17 @@ def check_root(root: Path):
 HORIZON = 100_000  # a sweep of runs longer than this tabulates them at each multiple of it
 
 
+def start_ray(address: str):
+    """Ray connected to the cluster at `address`, or to a local instance ("local") started with its
+    workers at this process's priority, as --parallel's runs are (Ray's default, nice 15, leaves a
+    sweep's runs every core that any other busy process wants)."""
+    import ray
+    local = {"_system_config": {"worker_niceness": 0}} if address == "local" else {}
+    ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False,
+             ignore_reinit_error=True, **local)
+    return ray
+
+
 def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], parallel: int = 1,
           ray_address: str | None = None, quiet: bool = False, seed_first: bool = False) -> dict:
     if parallel < 1:
@@ -602,9 +613,7 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
         f"{len(skipped) - running} finished already, {running} running in another process, "
         f"under {root}")
     if ray_address:
-        import ray
-        ray.init(address=None if ray_address == "local" else ray_address,
-                 include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+        ray = start_ray(ray_address)
         threads = int(passthrough[passthrough.index("--threads") + 1])
         remote = ray.remote(num_cpus=threads)(run_one)  # the run directories must be on shared storage
         codes = ray.get([remote.remote(cmd, log) for _, cmd, log, *_ in jobs])
