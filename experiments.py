@@ -751,8 +751,10 @@ def runs_table(run_dirs: list[Path]) -> str:
 def costs(run_dir: Path, per: int = 5000) -> dict:
     """Where a run's time went, from the phase timings of its rows (collect_s, train_s with
     updates, eval_s): seconds per `per` env steps of training, evaluation and collection, the
-    updates and acting steps they hold, and the run's wall time. Rows without timings (runs from
-    before they were logged) count for nothing; {} when none has them."""
+    updates and acting steps they hold, and the run's wall time; and the median over training phases
+    of seconds per update, the update's speed whatever pauses or busy neighbours some phases held.
+    Rows without timings (runs from before they were logged) count for nothing; {} when none has
+    them."""
     run = read_run(Path(run_dir))
     rows = run["rows"]
     if not any("train_s" in r or "collect_s" in r for r in rows):
@@ -761,28 +763,30 @@ def costs(run_dir: Path, per: int = 5000) -> dict:
     steps, repeat = max(run["env_steps"], 1), run["config"].get("action_repeat", 1)
     scale = per / steps
     collected = sum(1 for r in rows if "collect_s" in r)
+    per_update = [r["train_s"] / r["updates"] for r in rows if r.get("updates")]
     return {"env_steps": run["env_steps"], "per": per, "train_s": total("train_s") * scale,
             "updates": total("updates") * scale, "eval_s": total("eval_s") * scale,
             "evals": sum(1 for r in rows if "eval_s" in r) * scale,
             "collect_s": total("collect_s") * scale, "acting_steps": per / repeat if collected else 0.0,
+            "update_median_s": float(np.median(per_update)) if per_update else float("nan"),
             "wall_s": run["wall_s"]}
 
 
 def costs_table(run_dirs: list[Path], per: int = 5000) -> str:
     """costs() of each run as a table: per `per` env steps, seconds and share of each part."""
     lines = [f"| run | env steps | training (s per {per // 1000}k) | evaluation | collection | share: train / eval / "
-             "collect | s per update | wall time (min) |", "|-|-|-|-|-|-|-|-|"]
+             "collect | s per update | s per update, median phase | wall time (min) |", "|-|-|-|-|-|-|-|-|-|"]
     for d in run_dirs:
         c = costs(d, per)
         if not c:
-            lines.append(f"| {Path(d).name} | - | no phase timings in its rows | | | | | |")
+            lines.append(f"| {Path(d).name} | - | no phase timings in its rows | | | | | | |")
             continue
         parts = c["train_s"] + c["eval_s"] + c["collect_s"]
         share = " / ".join(f"{100 * c[k] / parts:.0f}%" for k in ("train_s", "eval_s", "collect_s")) if parts else "-"
         per_update = f"{c['train_s'] / c['updates']:.3f}" if c["updates"] else "-"
         lines.append(f"| {Path(d).name} | {c['env_steps']} | {c['train_s']:.1f} ({c['updates']:.0f} updates) | "
                      f"{c['eval_s']:.1f} ({c['evals']:.2f} evaluations) | {c['collect_s']:.1f} ({c['acting_steps']:.0f} acting "
-                     f"steps) | {share} | {per_update} | {c['wall_s'] / 60:.1f} |")
+                     f"steps) | {share} | {per_update} | {c['update_median_s']:.3f} | {c['wall_s'] / 60:.1f} |")
     return "\n".join(lines)
 
 

@@ -2599,7 +2599,12 @@ def test_costs_are_the_phase_timings_of_a_runs_rows_per_5k_env_steps(tmp_path, c
     assert c["eval_s"] == pytest.approx(20.0) and c["collect_s"] == pytest.approx(10.0)
     assert c["acting_steps"] == 1250 and c["wall_s"] == 200.0
     table = experiments.costs_table([tmp_path / "r"])
-    assert "| r | 10000 | 35.0 (70 updates) | 20.0 (1.00 evaluations) | 10.0 (1250 acting steps) | 54% / 31% / 15% | 0.500 | 3.3 |" in table
+    assert "| r | 10000 | 35.0 (70 updates) | 20.0 (1.00 evaluations) | 10.0 (1250 acting steps) | 54% / 31% / 15% | 0.500 | 0.500 | 3.3 |" in table
+    # a phase that held a pause (a stopped process): the run's seconds per update count it, the median phase does not
+    paused = [*rows[:-1], {"env_steps": 7000, "loss_model": 1.0, "updates": 70, "train_s": 350.0}, rows[-1]]
+    write_run(tmp_path / "paused", {"task": "reacher_easy", "method": "c2rl", "seed": 0, "steps": 10000}, paused)
+    assert experiments.costs(tmp_path / "paused")["update_median_s"] == pytest.approx(0.5)
+    assert "| 2.000 | 0.500 |" in experiments.costs_table([tmp_path / "paused"])
     write_run(tmp_path / "old", {"task": "reacher_easy", "method": "c2rl", "seed": 0}, [{"env_steps": 0, "eval_return": 1.0}])
     assert experiments.costs(tmp_path / "old") == {} and "no phase timings" in experiments.costs_table([tmp_path / "old"])
     assert experiments.main(["costs", str(tmp_path / "r")]) == 0 and table in capsys.readouterr().out
