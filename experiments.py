@@ -583,8 +583,8 @@ HORIZON = 100_000  # a sweep of runs longer than this tabulates them at each mul
 
 def start_ray(address: str):
     """Ray connected to the cluster at `address`, or to a local instance ("local") started with its
-    workers at this process's priority, as --parallel's runs are (Ray's default, nice 15, leaves a
-    sweep's runs every core that any other busy process wants)."""
+    workers at this process's priority, as --parallel's runs are (at Ray's default, nice 15, a
+    sweep's runs give way to every other busy process)."""
     import ray
     local = {"_system_config": {"worker_niceness": 0}} if address == "local" else {}
     ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False,

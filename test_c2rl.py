@@ -2913,9 +2913,12 @@ def test_sweep_of_two_tiny_runs_locally_then_skips_them(tmp_path, monkeypatch):
 
 def test_sweep_through_a_real_local_ray_instance(tmp_path):
     ray = pytest.importorskip("ray")
-    experiments.start_ray("local")  # the sweep below finds it started
-    # its runs yield to no other process: a worker runs at the sweep's own priority (Ray's default: nice 15)
-    assert ray.get(ray.remote(lambda: os.nice(0)).remote()) == os.nice(0)
+    experiments.start_ray("local")  # the sweep below finds it started, and shuts it down
+    try:  # its runs give way to no other process: a worker runs at the sweep's own priority (Ray's default: nice 15)
+        assert ray.get(ray.remote(lambda: os.nice(0)).remote()) == os.nice(0)
+    except BaseException:
+        ray.shutdown()
+        raise
     r = experiments.sweep(["reacher_easy"], ["c2rl"], [1.5], [0], tmp_path,
                           ["--preset", "tiny", "--steps", "100", "--threads", "1"], ray_address="local", quiet=True)
     assert r["failed"] == [] and len(r["ran"]) == 1
