@@ -1095,6 +1095,7 @@ def test_replay_sequences_come_from_one_episode_and_frames_stay_uint8():
     short.add({"obs": np.zeros((12, 64, 64, 3), np.uint8), "action": np.zeros((12, 1), np.float32),
                "reward": np.arange(12, dtype=np.float32)})
     assert set(short.sample(200, 10)["reward"][:, 0]) == {0, 1, 2}  # every start, the last one too
+    assert (short.sample(4, 12)["reward"] == np.arange(12)).all()  # one exactly a sequence long: usable
 
 
 def test_replay_draws_are_reproducible_from_its_generator():
