@@ -1181,6 +1181,20 @@ def test_an_evaluation_plays_the_episodes_one_environment_would_play_one_after_a
         assert env.bg_rng.bit_generator.state == twin.bg_rng.bit_generator.state
 
 
+def test_evaluation_environments_never_start_where_training_or_each_other_does(tmp_path):
+    run, _ = natural_run(tmp_path)
+    starts = {}  # each environment's first initial physics states, from its own task generator
+    for name, env in {"train": run.env, **run.eval_envs}.items():
+        starts[name] = []
+        for _ in range(3):
+            env.reset(render=False)
+            starts[name].append(env.env.physics.get_state().copy())
+    names = list(starts)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert not any(np.allclose(x, y) for x in starts[a] for y in starts[b]), (a, b)
+
+
 def test_lockstep_evaluation_returns_each_episodes_one_at_a_time_return(tmp_path):
     side_by_side, cfg = natural_run(tmp_path / "a", time_limit=48)
     alone, _ = natural_run(tmp_path / "b", time_limit=48)
