@@ -12,6 +12,7 @@ import json
 import math
 import os
 import pickle
+import re
 import shutil
 import signal
 import subprocess
@@ -1345,6 +1346,14 @@ def test_every_field_is_documented_in_help(capsys):
     for f in [*c2rl.dataclasses.fields(c2rl.Config), *c2rl.dataclasses.fields(c2rl.RunDirFlags)]:
         assert "--" + f.name.replace("_", "-") in out
     assert "run directory:" in out  # bookkeeping flags apart from the hyperparameters
+
+
+def test_every_test_the_readme_names_is_in_the_suite():
+    names = set(re.findall(r"`(test_\w+?)(\*?)`", (Path(__file__).parent / "README.md").read_text()))
+    tests = [n for n in globals() if n.startswith("test_")]
+    assert names, "the README names no tests"
+    missing = [n + star for n, star in names if not any(t == n or (star and t.startswith(n)) for t in tests)]
+    assert not missing, missing
 
 
 @pytest.mark.parametrize("argv", [["--task", "nonexistent"], ["--beta", "-1"], ["--return-window", "0"],
