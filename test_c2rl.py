@@ -2158,6 +2158,12 @@ def test_natural_playback_advances_one_frame_per_step_and_loops():
     start = source.t
     seen = [int(source.next()[0, 0, 0]) for _ in range(7)]
     assert seen == [(start + k) % 3 for k in range(7)]
+    two = natural_bg.VideoSource([frames, 10 + frames[:2]])  # 3 and 2 frames
+    rng, starts = np.random.default_rng(0), set()
+    for _ in range(200):
+        two.reset(rng)  # each episode: a video and a start frame drawn from the episode's generator
+        starts.add(int(two.next()[0, 0, 0]))
+    assert starts == {0, 1, 2, 10, 11}
 
 
 def test_natural_decoding_a_written_clip_round_trips(tmp_path):
