@@ -726,6 +726,29 @@ def test_eq11_evaluation_acts_with_tanh_of_the_mean_and_collection_samples(monke
     assert not torch.allclose(sampled, action)
 
 
+def test_eq1_acting_feeds_each_step_the_action_taken_before_it():
+    agent, cfg = double_agent()  # the plan step on: the refined action, noise added, is the one taken
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8, generator=g)
+    state = tuple(x.double() for x in agent.initial_state("cpu"))
+    action, state = agent.policy(obs[0], state, explore=True, noise=0.3)
+    assert torch.equal(state[2], action[None]) and action.abs().sum() > 0
+    _, after = agent.policy(obs[1], state, explore=False, noise=0.0)
+    torch.testing.assert_close(after[0], agent.wm.rssm.deter_step(state[0], state[1], action[None]))
+
+
+def test_an_evaluation_step_takes_the_noise_drawn_for_its_episode_and_step():
+    cfg = config("tiny")
+    noise = c2rl.evaluation_noise(cfg, 2, episodes=3, steps=4)
+    rows = torch.tensor([2, 0])
+    for t in range(4):
+        draws = c2rl.step_draws(noise, rows, t)
+        assert torch.equal(draws["post"], noise["post"][rows, t])
+        for k in ("stoch", "action"):  # imagine's layout: [H, N, ...]
+            for i, row in enumerate(rows):
+                assert torch.equal(draws["plan"][k][:, i], noise[k][row, t])
+
+
 def tanh_gaussian_entropy(mu, sigma):
     """Differential entropy of a = tanh(u), u ~ N(μ, σ²), by quadrature over u in float64:
     H(a) = H(u) + E[log(1 - tanh²u)] = ½ log(2πeσ²) - 2 E[log cosh u]."""
