@@ -1175,7 +1175,10 @@ def fork_rng(device: torch.device, enabled: bool = True):
 
 def train_batch(agent: Agent, opts: dict, replay: Replay, return_range: ReturnRange, cfg: Config,
                 device) -> dict:
-    """One update: sample, update the world model, then the behaviour from its posterior states."""
+    """One update: sample, update the world model, then the behaviour from its posterior states.
+
+    The behaviour imagines with the world model after this update's model step; Dreamer v1 and
+    CVRL compute all three losses before any step, so theirs imagine one Adam step earlier."""
     metrics, post = update_world_model(agent, opts, sample_batch(replay, return_range, cfg, device),
                                        cfg)
     metrics.update(update_behaviour(agent, opts, post, cfg))
