@@ -2184,7 +2184,7 @@ def test_natural_playback_advances_one_frame_per_step_and_loops():
     two = natural_bg.VideoSource([frames, 10 + frames[:2]])  # 3 and 2 frames
     rng, starts = np.random.default_rng(0), set()
     for _ in range(200):
-        two.reset(rng)  # each episode: a video and a start frame drawn from the episode's generator
+        two.reset(rng)  # each episode: a video and a start frame drawn from the generator it is given
         starts.add(int(two.next()[0, 0, 0]))
     assert starts == {0, 1, 2, 10, 11}
 
