@@ -57,8 +57,7 @@ def update_fn(cfg: c2rl.Config, device):
     batch = c2rl.synthetic_batch(cfg, 2, device)
 
     def update():
-        _, post = c2rl.update_world_model(agent, opts, batch, cfg)
-        c2rl.update_behaviour(agent, opts, post, cfg)
+        c2rl.update(agent, opts, batch, cfg)
         c2rl.sync(device)
     return update
 

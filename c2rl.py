@@ -16,7 +16,7 @@ Equation -> function (the tests carry the same numbers: test_eq10_..., test_eq12
     Eq. 10       limited_returns, discretize_returns, ReturnRange (R_min / R_max)
     Eq. 11       Actor
     Eq. 12       lambda_return, imagined_returns
-    Eq. 13, 14   imagine, behaviour_loss, update_behaviour
+    Eq. 13, 14   imagine, behaviour_loss, behaviour_gradients, update
     Sec. 3 (MPC) plan_action                       (CVRL's one gradient step on the first action)
     Eq. 15       experiments.py (cosine similarity of latent pairs)
 
@@ -33,6 +33,8 @@ Readings where the paper is ambiguous (each pinned by a test):
     - The evaluation action is tanh(μ) (Actor.mode), not Dreamer's most likely of 100 samples.
     - The InfoNCE denominators include the positive itself (an anchor is always its own positive).
     - Free nats clamp the batch-mean KL, as Dreamer v1 does.
+    - An update takes the world model's, actor's and value's gradients before any step (Dreamer
+      v1's and CVRL's order), so imagination runs on the world model before this update's step.
     - Mixed precision (--precision bf16, danijar/dreamer's --precision 16 in bf16): layers in bf16,
       weights, scores, log-likelihoods, KL, returns and gradient norms in float32 (autocast).
 
@@ -785,48 +787,66 @@ def autocast(precision: str, device_type: str):
     return torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
+MODULES = {"model": "wm", "actor": "actor", "value": "value"}  # each optimizer's module of Agent
+
+
 def make_optimizers(agent: Agent, cfg: Config) -> dict:
     """Adam per model, fused: one kernel over all of a model's tensors instead of about ten
     operators per tensor (the same update up to rounding)."""
-    return {"model": torch.optim.Adam(agent.wm.parameters(), cfg.model_lr, fused=True),
-            "actor": torch.optim.Adam(agent.actor.parameters(), cfg.actor_lr, fused=True),
-            "value": torch.optim.Adam(agent.value.parameters(), cfg.value_lr, fused=True)}
+    lr = {"model": cfg.model_lr, "actor": cfg.actor_lr, "value": cfg.value_lr}
+    return {k: torch.optim.Adam(getattr(agent, m).parameters(), lr[k], fused=True)
+            for k, m in MODULES.items()}
 
 
-def _step(opt, params, grads, clip):
-    for p, g in zip(params, grads):
-        p.grad = g
-    norm = nn.utils.clip_grad_norm_(params, clip)
-    opt.step()
-    return norm
-
-
-def update_world_model(agent: Agent, opts: dict, batch: dict, cfg: Config):
-    """One Adam step on Eq. 9; returns (metrics as 0-d tensors, posterior states)."""
+def world_model_gradients(agent: Agent, batch: dict, cfg: Config):
+    """Eq. 9 and its gradients on the world model's weights -> (metrics as 0-d tensors, posterior
+    states, {"model": gradients})."""
     with autocast(cfg.precision, batch["obs"].device.type):
         loss, metrics, post = world_model_loss(agent.wm, batch["obs"], batch["action"],
                                                batch["reward"], batch["bins"], cfg)
-    params = list(agent.wm.parameters())
-    grads = torch.autograd.grad(loss, params)
-    metrics["grad_norm_model"] = _step(opts["model"], params, grads, cfg.grad_clip)
-    return {k: v.detach() for k, v in metrics.items()}, post
+    grads = torch.autograd.grad(loss, list(agent.wm.parameters()))
+    return {k: v.detach() for k, v in metrics.items()}, post, {"model": grads}
 
 
-def update_behaviour(agent: Agent, opts: dict, post: dict, cfg: Config) -> dict:
-    """One Adam step each for the actor (Eq. 13) and the value (Eq. 14); returns their losses and
-    behaviour_loss's diagnostics as 0-d tensors.
+def behaviour_gradients(agent: Agent, post: dict, cfg: Config):
+    """Eq. 13 and 14 and their gradients on the actor's and the value's weights -> (their losses
+    and behaviour_loss's diagnostics as 0-d tensors, {"actor": gradients, "value": gradients}).
 
     autograd.grad with only the actor's (then the value's) parameters as inputs computes no
     weight gradients for the world model or the value, so the actor loss leaves them untouched."""
     with autocast(cfg.precision, post["deter"].device.type):
         actor_loss, value_loss, diagnostics = behaviour_loss(agent.wm, agent.actor, agent.value,
                                                              post, cfg)
-    actor_params, value_params = list(agent.actor.parameters()), list(agent.value.parameters())
-    actor_grads = torch.autograd.grad(actor_loss, actor_params, retain_graph=True)
-    value_grads = torch.autograd.grad(value_loss, value_params)
-    _step(opts["actor"], actor_params, actor_grads, cfg.grad_clip)
-    _step(opts["value"], value_params, value_grads, cfg.grad_clip)
-    return {"loss_actor": actor_loss.detach(), "loss_value": value_loss.detach(), **diagnostics}
+    actor_grads = torch.autograd.grad(actor_loss, list(agent.actor.parameters()),
+                                      retain_graph=True)
+    value_grads = torch.autograd.grad(value_loss, list(agent.value.parameters()))
+    metrics = {"loss_actor": actor_loss.detach(), "loss_value": value_loss.detach(), **diagnostics}
+    return metrics, {"actor": actor_grads, "value": value_grads}
+
+
+def apply_gradients(agent: Agent, opts: dict, grads: dict, cfg: Config) -> dict:
+    """One step of each named optimizer on its gradients, clipped to norm cfg.grad_clip ->
+    {name: the gradient norm before clipping}."""
+    norms = {}
+    for name, g in grads.items():
+        params = list(getattr(agent, MODULES[name]).parameters())
+        for p, gp in zip(params, g):
+            p.grad = gp
+        norms[name] = nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opts[name].step()
+    return norms
+
+
+def update(agent: Agent, opts: dict, batch: dict, cfg: Config) -> dict:
+    """One update (Eq. 9, then Eq. 13-14 from its posterior states) -> metrics as 0-d tensors.
+
+    Dreamer v1's order (CVRL's too): all three gradients are taken from the weights before the
+    update, so imagination runs on the world model this update has not yet stepped."""
+    metrics, post, grads = world_model_gradients(agent, batch, cfg)
+    behaviour, behaviour_grads = behaviour_gradients(agent, post, cfg)
+    metrics["grad_norm_model"] = apply_gradients(agent, opts, {**grads, **behaviour_grads},
+                                                 cfg)["model"]
+    return {**metrics, **behaviour}
 
 
 # --- replay, with Eq. 10's R_min / R_max and bins -------------------------------------------------
@@ -1175,14 +1195,8 @@ def fork_rng(device: torch.device, enabled: bool = True):
 
 def train_batch(agent: Agent, opts: dict, replay: Replay, return_range: ReturnRange, cfg: Config,
                 device) -> dict:
-    """One update: sample, update the world model, then the behaviour from its posterior states.
-
-    The behaviour imagines with the world model after this update's model step; Dreamer v1 and
-    CVRL compute all three losses before any step, so theirs imagine one Adam step earlier."""
-    metrics, post = update_world_model(agent, opts, sample_batch(replay, return_range, cfg, device),
-                                       cfg)
-    metrics.update(update_behaviour(agent, opts, post, cfg))
-    return metrics
+    """One update on a batch sampled from the replay."""
+    return update(agent, opts, sample_batch(replay, return_range, cfg, device), cfg)
 
 
 class NonFiniteLoss(RuntimeError):
@@ -2302,9 +2316,10 @@ def synthetic_batch(cfg: Config, action_dim: int, device) -> dict:
 
 def time_update(agent: Agent, cfg: Config, device, repeats: int = 1,
                 warmup: int = 1) -> tuple[float, float]:
-    """Median seconds of a world-model and a behaviour update on a synthetic batch, after `warmup`
-    untimed updates; restores every parameter and RNG afterwards, so a timed run trains exactly like
-    an untimed one."""
+    """Median seconds of `update`'s two parts on a synthetic batch, after `warmup` untimed updates:
+    the world model's (Eq. 9 and its gradients) and the behaviour's (Eq. 13-14, their gradients
+    and the three optimizer steps). Restores every parameter and RNG afterwards, so a timed run
+    trains exactly like an untimed one."""
     saved = copy.deepcopy(agent.state_dict())
     opts = make_optimizers(agent, cfg)
     wm_s, beh_s = [], []
@@ -2312,9 +2327,10 @@ def time_update(agent: Agent, cfg: Config, device, repeats: int = 1,
         batch = synthetic_batch(cfg, agent.action_dim, device)
         for _ in range(warmup + repeats):
             t0 = time.perf_counter()
-            _, post = update_world_model(agent, opts, batch, cfg)
+            _, post, grads = world_model_gradients(agent, batch, cfg)
             sync(device); t1 = time.perf_counter()
-            update_behaviour(agent, opts, post, cfg)
+            grads.update(behaviour_gradients(agent, post, cfg)[1])
+            apply_gradients(agent, opts, grads, cfg)
             sync(device); t2 = time.perf_counter()
             wm_s.append(t1 - t0); beh_s.append(t2 - t1)
     agent.load_state_dict(saved)

@@ -434,8 +434,9 @@ def similarity_experiment(task: str, episodes: int, updates: int, seed: int, pre
         for ep in data:
             replay.add(ep)
         for k in range(updates):
-            metrics, _ = c2rl.update_world_model(agent, opts, c2rl.sample_batch(replay, return_range, cfg,
-                                                                                torch.device("cpu")), cfg)
+            batch = c2rl.sample_batch(replay, return_range, cfg, torch.device("cpu"))
+            metrics, _, grads = c2rl.world_model_gradients(agent, batch, cfg)
+            c2rl.apply_gradients(agent, opts, grads, cfg)
         if not quiet:
             print(f"similarity: {method}: {updates} world-model updates, last loss "
                   f"{metrics['loss_model'].item():.3f}", flush=True)

@@ -831,13 +831,13 @@ def test_actor_diagnostics_are_finite_where_the_actions_round_to_the_box_edge():
 def test_eq13_actor_loss_leaves_world_model_gradients_and_weights_untouched():
     agent, cfg = small_agent()
     opts = c2rl.make_optimizers(agent, cfg)
-    batch = small_batch(cfg)
-    _, post = c2rl.update_world_model(agent, opts, batch, cfg)
-    for p in agent.wm.parameters():
-        p.grad = None
+    _, post, _ = c2rl.world_model_gradients(agent, small_batch(cfg), cfg)
     before = {k: v.clone() for k, v in agent.wm.state_dict().items()}
     actor_before = [p.clone() for p in agent.actor.parameters()]
-    c2rl.update_behaviour(agent, opts, post, cfg)
+    _, grads = c2rl.behaviour_gradients(agent, post, cfg)
+    assert set(grads) == {"actor", "value"}
+    assert [g.shape for g in grads["actor"]] == [p.shape for p in agent.actor.parameters()]
+    c2rl.apply_gradients(agent, opts, grads, cfg)
     assert all(p.grad is None for p in agent.wm.parameters())
     assert all(torch.equal(v, agent.wm.state_dict()[k]) for k, v in before.items())
     assert any(not torch.equal(a, b) for a, b in zip(actor_before, agent.actor.parameters()))
@@ -907,7 +907,7 @@ def test_eq13_14_each_step_is_one_clipped_adam_step_on_its_own_oracle_loss(model
     post = start_states(cfg)
     twin = c2rl.copy.deepcopy(agent)
     noise = RecordNoise(monkeypatch)
-    c2rl.update_behaviour(agent, c2rl.make_optimizers(agent, cfg), post, cfg)
+    c2rl.apply_gradients(agent, c2rl.make_optimizers(agent, cfg), c2rl.behaviour_gradients(agent, post, cfg)[1], cfg)
     h, s = post["deter"].reshape(-1, cfg.deter_size), post["stoch"].reshape(-1, cfg.stoch_size)
     o_loss = o_behaviour(twin, h, s, noise.draws, cfg)[loss]
     params = list(getattr(twin, model).parameters())
@@ -920,6 +920,31 @@ def test_eq13_14_each_step_is_one_clipped_adam_step_on_its_own_oracle_loss(model
         m, v = 0.1 * g, 0.001 * g ** 2  # Adam's first step, bias-corrected: m̂ = g, v̂ = g²
         step = (m / 0.1) / (torch.sqrt(v / 0.001) + eps)
         torch.testing.assert_close(new, p - lr * step)
+
+
+@pytest.mark.parametrize("method", ["c2rl", "cvrl"])
+def test_an_update_takes_all_three_gradients_from_the_same_weights_then_steps(method):
+    """Dreamer v1's order (dreamer.py, _train): Eq. 9, 13 and 14 and their gradients all from the
+    weights before the update, then one clipped step each. With SGD at lr 1 each model moves by
+    its clipped gradient, so a behaviour gradient taken after the model's (or the value's) step
+    would show."""
+    agent, cfg = small_agent(method=method)
+    twin = c2rl.copy.deepcopy(agent)
+    batch = small_batch(cfg)
+    modules = {"model": "wm", "actor": "actor", "value": "value"}
+    opts = {k: torch.optim.SGD(getattr(agent, m).parameters(), lr=1.0) for k, m in modules.items()}
+    torch.manual_seed(2)
+    c2rl.update(agent, opts, batch, cfg)
+    torch.manual_seed(2)
+    loss, _, post = c2rl.world_model_loss(twin.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
+    actor_loss, value_loss, _ = c2rl.behaviour_loss(twin.wm, twin.actor, twin.value, post, cfg)
+    for name, o_loss in (("model", loss), ("actor", actor_loss), ("value", value_loss)):
+        params = list(getattr(twin, modules[name]).parameters())
+        grads = torch.autograd.grad(o_loss, params, retain_graph=True)
+        norm = torch.sqrt(sum((g ** 2).sum() for g in grads))
+        scale = min(1.0, cfg.grad_clip / (norm.item() + 1e-6))
+        for p, g, new in zip(params, grads, getattr(agent, modules[name]).parameters()):
+            torch.testing.assert_close(new, p - scale * g)
 
 
 # --- Sec. 3: the plan step ------------------------------------------------------------------------
@@ -1094,8 +1119,7 @@ def test_the_update_never_reads_a_tensor_back_to_the_host(method, monkeypatch):
                 raise AssertionError(f"c2rl.py reads a tensor back with {_name} inside the update")
             return _orig(self, *args, **kwargs)
         monkeypatch.setattr(torch.Tensor, name, guarded)
-    metrics, post = c2rl.update_world_model(agent, opts, batch, cfg)
-    metrics.update(c2rl.update_behaviour(agent, opts, post, cfg))
+    metrics = c2rl.update(agent, opts, batch, cfg)
     monkeypatch.undo()
     assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and torch.isfinite(v) for v in metrics.values())
 
