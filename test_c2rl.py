@@ -1427,8 +1427,10 @@ def test_config_of_the_wrong_type_is_one_line_naming_the_flag():
 def test_ctrl_c_while_starting_is_one_line_and_exit_130(tmp_path):
     proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--logdir", str(tmp_path / "r")],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    time.sleep(0.5)  # torch and dm_control are still loading
-    proc.send_signal(signal.SIGINT)
+    deadline = time.time() + 60  # until torch's libraries are mapped: c2rl.py imports torch after its handler
+    while time.time() < deadline and "libtorch" not in Path(f"/proc/{proc.pid}/maps").read_text():
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGINT)  # torch and dm_control are still loading
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "Traceback" not in err and "interrupted" in err
 
