@@ -927,8 +927,8 @@ def test_an_update_takes_all_three_gradients_from_the_same_weights_then_steps(me
     """Dreamer v1's order (dreamer.py, _train): Eq. 9, 13 and 14 and their gradients all from the
     weights before the update, then one clipped step each. With SGD at lr 1 each model moves by
     its clipped gradient, so a behaviour gradient taken after the model's (or the value's) step
-    would show."""
-    agent, cfg = small_agent(method=method)
+    would show. The clip, 0.3, cuts the model's and the value's gradients and not the actor's."""
+    agent, cfg = small_agent(method=method, grad_clip=0.3)
     twin = c2rl.copy.deepcopy(agent)
     batch = small_batch(cfg)
     modules = {"model": "wm", "actor": "actor", "value": "value"}
@@ -938,13 +938,15 @@ def test_an_update_takes_all_three_gradients_from_the_same_weights_then_steps(me
     torch.manual_seed(2)
     loss, _, post = c2rl.world_model_loss(twin.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
     actor_loss, value_loss, _ = c2rl.behaviour_loss(twin.wm, twin.actor, twin.value, post, cfg)
+    scales = {}
     for name, o_loss in (("model", loss), ("actor", actor_loss), ("value", value_loss)):
         params = list(getattr(twin, modules[name]).parameters())
         grads = torch.autograd.grad(o_loss, params, retain_graph=True)
         norm = torch.sqrt(sum((g ** 2).sum() for g in grads))
-        scale = min(1.0, cfg.grad_clip / (norm.item() + 1e-6))
+        scales[name] = min(1.0, cfg.grad_clip / (norm.item() + 1e-6))
         for p, g, new in zip(params, grads, getattr(agent, modules[name]).parameters()):
-            torch.testing.assert_close(new, p - scale * g)
+            torch.testing.assert_close(new, p - scales[name] * g)
+    assert scales["model"] < 1 and scales["value"] < 1 and scales["actor"] == 1  # each clipped by its own norm
 
 
 # --- Sec. 3: the plan step ------------------------------------------------------------------------
