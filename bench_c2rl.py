@@ -1,4 +1,4 @@
-"""Where the time goes in c2rl: seconds per update (world model / behaviour) in fp32 and in bf16,
+"""Where the time goes in c2rl: seconds per update (world model / behaviour and the steps) in fp32 and bf16,
 the acting step, collection rate vs the bare environment, replay bytes per frame, peak RSS, and the
 update's FLOPs against the machine's measured fp32 and bf16 matmul rates. Medians over several
 repetitions after a warm-up.
@@ -187,7 +187,7 @@ def main():
             key = f"{preset}_{precision}"
             r[f"world_model_s_{key}"], r[f"behaviour_s_{key}"], r[f"update_s_{key}"] = wm, beh, wm + beh
             show(f"update, {preset} {precision}", f"{wm + beh:.3f} s",
-                 f"world model {wm:.3f} s + behaviour {beh:.3f} s")
+                 f"world model {wm:.3f} s + behaviour and steps {beh:.3f} s")
             del agent
         for k in ("world_model_s", "behaviour_s", "update_s"):  # what --precision auto runs
             r[f"{k}_{preset}"] = r[f"{k}_{preset}_{auto}"]
