@@ -82,6 +82,14 @@ def test_installed_packages_are_the_lock():
     assert not bad, f"installed packages differ from requirements.txt ({'; '.join(bad)}): run pip install -r requirements.txt"
 
 
+def test_ci_runs_exactly_the_readmes_test_command():
+    readme = [line.split("#")[0].strip() for line in (HERE / "README.md").read_text().splitlines()]
+    command = [line for line in readme if line.startswith("python -m pytest")]
+    assert len(command) == 1 and "-n 2" in command[0]  # two workers, one per core of a 2-core machine
+    ci = [line.strip() for line in (HERE / ".ci" / "run").read_text().splitlines() if line.strip()]
+    assert ci[-1] == command[0]
+
+
 # --- helpers and float64 oracles, written out by hand ---------------------------------------------
 
 def tensor(values, dtype=torch.float64):
