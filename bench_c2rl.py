@@ -1,7 +1,9 @@
-"""Where the time goes in c2rl: seconds per update (world model / behaviour and the steps) in fp32
-and in bf16, the acting step, collection rate vs the bare environment, replay bytes per frame, peak
-RSS, and the update's FLOPs against the machine's measured fp32 and bf16 matmul rates. Medians over
-several repetitions after a warm-up.
+"""Where the time goes in c2rl: seconds per update, acting, collection, memory and FLOPs.
+
+Seconds per update (world model / behaviour and the three optimizer steps) in fp32 and in bf16, the
+acting step, collection rate vs the bare environment, replay bytes per frame, peak RSS, and the
+update's FLOPs against the machine's measured fp32 and bf16 matmul rates. Medians over several
+repetitions after a warm-up.
 
     python bench_c2rl.py            # a table
     python bench_c2rl.py --json     # one JSON object
