@@ -838,15 +838,16 @@ def apply_gradients(agent: Agent, opts: dict, grads: dict, cfg: Config) -> dict:
 
 
 def update(agent: Agent, opts: dict, batch: dict, cfg: Config) -> dict:
-    """One update (Eq. 9, then Eq. 13-14 from its posterior states) -> metrics as 0-d tensors.
+    """One update (Eq. 9, then Eq. 13-14 from its posterior states) -> metrics as 0-d tensors,
+    with each model's gradient norm before clipping (grad_norm_model / _actor / _value).
 
     Dreamer v1's order (CVRL's too): all three gradients are taken from the weights before the
     update, so imagination runs on the world model this update has not yet stepped."""
     metrics, post, grads = world_model_gradients(agent, batch, cfg)
     behaviour, behaviour_grads = behaviour_gradients(agent, post, cfg)
-    metrics["grad_norm_model"] = apply_gradients(agent, opts, {**grads, **behaviour_grads},
-                                                 cfg)["model"]
-    return {**metrics, **behaviour}
+    norms = apply_gradients(agent, opts, {**grads, **behaviour_grads}, cfg)
+    return {**metrics, "grad_norm_model": norms["model"], **behaviour,
+            "grad_norm_actor": norms["actor"], "grad_norm_value": norms["value"]}
 
 
 # --- replay, with Eq. 10's R_min / R_max and bins -------------------------------------------------

@@ -942,7 +942,7 @@ def test_an_update_takes_all_three_gradients_from_the_same_weights_then_steps(me
     modules = {"model": "wm", "actor": "actor", "value": "value"}
     opts = {k: torch.optim.SGD(getattr(agent, m).parameters(), lr=1.0) for k, m in modules.items()}
     torch.manual_seed(2)
-    c2rl.update(agent, opts, batch, cfg)
+    metrics = c2rl.update(agent, opts, batch, cfg)
     torch.manual_seed(2)
     loss, _, post = c2rl.world_model_loss(twin.wm, batch["obs"], batch["action"], batch["reward"], batch["bins"], cfg)
     actor_loss, value_loss, _ = c2rl.behaviour_loss(twin.wm, twin.actor, twin.value, post, cfg)
@@ -954,6 +954,7 @@ def test_an_update_takes_all_three_gradients_from_the_same_weights_then_steps(me
         scales[name] = min(1.0, cfg.grad_clip / (norm.item() + 1e-6))
         for p, g, new in zip(params, grads, getattr(agent, modules[name]).parameters()):
             torch.testing.assert_close(new, p - scales[name] * g)
+        torch.testing.assert_close(metrics[f"grad_norm_{name}"], norm)  # logged before clipping
     assert scales["model"] < 1 and scales["value"] < 1 and scales["actor"] == 1  # each clipped by its own norm
 
 
