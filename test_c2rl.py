@@ -958,6 +958,19 @@ def test_an_update_takes_all_three_gradients_from_the_same_weights_then_steps(me
     assert scales["model"] < 1 and scales["value"] < 1 and scales["actor"] == 1  # each clipped by its own norm
 
 
+def test_timing_an_update_leaves_the_agent_and_the_random_stream_as_they_were():
+    """The run times one update on a synthetic batch before it trains (the ETA): training must
+    start from the same weights and the same random stream as an untimed run."""
+    agent, cfg = small_agent()
+    before = {k: v.clone() for k, v in agent.state_dict().items()}
+    torch.manual_seed(3)
+    rng = torch.get_rng_state()
+    wm_s, beh_s = c2rl.time_update(agent, cfg, torch.device("cpu"), repeats=2, warmup=1)
+    assert wm_s > 0 and beh_s > 0
+    assert all(torch.equal(v, agent.state_dict()[k]) for k, v in before.items())
+    assert torch.equal(torch.get_rng_state(), rng)
+
+
 # --- Sec. 3: the plan step ------------------------------------------------------------------------
 
 def imagined_first_return(agent, h, s, a0, cfg, seed, later=None):
