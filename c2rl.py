@@ -35,6 +35,7 @@ Readings where the paper is ambiguous (each pinned by a test):
     - Free nats clamp the batch-mean KL, as Dreamer v1 does.
     - An update takes the world model's, actor's and value's gradients before any step (Dreamer
       v1's and CVRL's order), so imagination runs on the world model before this update's step.
+    - Adam's ε is 1e-7, TensorFlow's default that both codebases train with (make_optimizers).
     - Mixed precision (--precision bf16, danijar/dreamer's --precision 16 in bf16): layers in bf16,
       weights, scores, log-likelihoods, KL, returns and gradient norms in float32 (autocast).
 
@@ -790,11 +791,17 @@ def autocast(precision: str, device_type: str):
 MODULES = {"model": "wm", "actor": "actor", "value": "value"}  # each optimizer's module of Agent
 
 
+ADAM_EPS = 1e-7  # tf.optimizers.Adam's default, which Dreamer v1 and CVRL train with
+
+
 def make_optimizers(agent: Agent, cfg: Config) -> dict:
     """Adam per model, fused: one kernel over all of a model's tensors instead of about ten
-    operators per tensor (the same update up to rounding)."""
+    operators per tensor (the same update up to rounding).
+
+    ε = 1e-7 as in Dreamer v1 and CVRL. TF adds it to the bias-uncorrected √v, which is torch's ε
+    at 1e-7 / √(1 - 0.999^t): 3.2e-6 at the first step, within 10% of 1e-7 after 1,750 steps."""
     lr = {"model": cfg.model_lr, "actor": cfg.actor_lr, "value": cfg.value_lr}
-    return {k: torch.optim.Adam(getattr(agent, m).parameters(), lr[k], fused=True)
+    return {k: torch.optim.Adam(getattr(agent, m).parameters(), lr[k], eps=ADAM_EPS, fused=True)
             for k, m in MODULES.items()}
 
 

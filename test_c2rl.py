@@ -922,7 +922,7 @@ def test_eq13_14_each_step_is_one_clipped_adam_step_on_its_own_oracle_loss(model
     grads = torch.autograd.grad(o_loss, params)
     norm = torch.sqrt(sum((g ** 2).sum() for g in grads))
     scale = min(1.0, cfg.grad_clip / (norm.item() + 1e-6))
-    lr, eps = getattr(cfg, f"{model}_lr"), 1e-8
+    lr, eps = getattr(cfg, f"{model}_lr"), 1e-7  # TF's Adam ε, as Dreamer v1 and CVRL run it
     for p, g, new in zip(params, grads, getattr(agent, model).parameters()):
         g = g * scale
         m, v = 0.1 * g, 0.001 * g ** 2  # Adam's first step, bias-corrected: m̂ = g, v̂ = g²
