@@ -33,6 +33,7 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
 import threading
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
@@ -164,6 +165,7 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     tasks = sorted({k[0] for k in groups})
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.6), squeeze=False)
@@ -187,11 +189,12 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
             ax.fill_between(steps, mean - std, mean + std, color="0.5", alpha=0.15)
         ax.set_title(task)
         ax.set_xlabel("environment steps")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
         ax.set_ylabel("evaluation return" if metrics == ("eval_return",) else ", ".join(metrics))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    if title:
-        fig.suptitle(title, fontsize=10)
+    if title:  # wrapped to the figure's width: about 55 characters a 5-inch panel at 10 pt
+        fig.suptitle(textwrap.fill(title, 55 * len(tasks)), fontsize=10)
     fig.tight_layout()
     save_figure(fig, out)
     plt.close(fig)
