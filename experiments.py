@@ -19,6 +19,9 @@
         interval and the performance profile; each method as it stood at each horizon; random
         actions on the runs' own episodes and published 100k scores beside them; what each run's
         actor and reward head did between the horizons, from its training rows
+    python experiments.py publish RUN_DIR... --to ROOT
+        a run's record for docs/: config.json, run.json and the whole rows of metrics.jsonl in
+        ROOT/<run>/, never episodes or checkpoints; a record there is lengthened, never replaced
     python experiments.py sweep --tasks T... --methods c2rl cvrl --betas 0 0.5 1.5 3 --seeds 0 1 2
                                 [--parallel N | --ray ADDRESS|local] [--logdir ROOT] [c2rl.py flags]
         the grid, one run directory each; finished runs are skipped, interrupted ones resumed;
@@ -199,6 +202,52 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
     save_figure(fig, out)
     plt.close(fig)
     return Path(out)
+
+
+# --- publishing a run's record --------------------------------------------------------------------
+
+RECORD = ("config.json", "run.json")  # with metrics.jsonl's whole rows: what docs/ keeps of a run
+
+
+def publish(run_dirs: list[Path], root: Path) -> list[dict]:
+    """Copy each run's record to root/<run name>/: config.json, run.json and the whole rows of
+    metrics.jsonl (a row still being written is left out); never its episodes, checkpoints or
+    videos -> [{"dir", "rows", "env_steps"}]. Every run is checked before anything is written: a
+    record already there whose rows are not a prefix of the run's (a run of that name started
+    anew, or rows the run no longer has) is refused, so a copy can lengthen a record, never
+    replace it."""
+    plans = []
+    for d in map(Path, run_dirs):
+        run = read_run(d)  # a c2rl run directory with valid rows
+        data = (d / "metrics.jsonl").read_bytes()
+        data = data[:data.rfind(b"\n") + 1]
+        out = Path(root) / d.name
+        if out.resolve() == d.resolve():
+            raise ValueError(f"{d}: --to {root} is the run's own directory; give another ROOT")
+        if any(out == o for _, o, _, _ in plans):
+            raise ValueError(f"{d}: two of the runs given are named {d.name}")
+        if not data:
+            raise ValueError(f"{d} has no whole row yet: nothing to publish")
+        old = out / "metrics.jsonl"
+        if old.exists() and not data.startswith(old.read_bytes()):
+            raise ValueError(f"{old} is not a prefix of {d}'s rows (a run of that name started anew, "
+                             f"or rows it no longer has): refused, nothing was written")
+        plans.append((d, out, data, run))
+    if Path(root).exists() and not Path(root).is_dir():
+        raise ValueError(f"--to {root} is a file, not a directory")
+    try:
+        Path(root).mkdir(parents=True, exist_ok=True)
+        c2rl.prove_writable(Path(root))
+    except OSError as e:
+        raise ValueError(f"--to {root} cannot be written ({e.strerror or type(e).__name__})") from None
+    done = []
+    for d, out, data, run in plans:
+        out.mkdir(exist_ok=True)
+        for name in (n for n in RECORD if (d / n).exists()):
+            c2rl.atomic_write(out / name, lambda tmp, src=d / name: tmp.write_bytes(src.read_bytes()))
+        c2rl.atomic_write(out / "metrics.jsonl", lambda tmp, data=data: tmp.write_bytes(data))
+        done.append({"dir": out, "rows": data.count(b"\n"), "env_steps": run["env_steps"]})
+    return done
 
 
 # --- reference policies on a run's own evaluation episodes ------------------------------------
@@ -1151,6 +1200,10 @@ def main(argv=None) -> int:
     p.add_argument("--random", action="store_true",
                    help="also per task the score of random actions on the runs' own evaluation episodes (physics "
                         "only, minutes), beside the published 100k anchors")
+    p = sub.add_parser("publish", help="copy runs' config.json, run.json and whole metrics rows to ROOT/<run>/ "
+                                       "(never episodes or checkpoints; a record is lengthened, never replaced)")
+    p.add_argument("runs", nargs="+", help="run directories")
+    p.add_argument("--to", required=True, metavar="ROOT", help="directory of the published records, e.g. docs/results/X")
     p = sub.add_parser("sweep", help="a grid of runs, locally or on Ray; unknown flags go to c2rl.py")
     p.add_argument("--tasks", nargs="+", required=True)
     p.add_argument("--methods", nargs="+", default=["c2rl"], choices=["c2rl", "cvrl"])
@@ -1191,6 +1244,9 @@ def main(argv=None) -> int:
                 print(f"wrote {out}")
             if profile is not None:
                 print(f"wrote {profile_figure(dirs, profile)}")
+        elif args.command == "publish":
+            for r in publish([Path(d) for d in args.runs], Path(args.to)):
+                print(f"published {r['dir']}: {r['rows']} rows, to {r['env_steps']} env steps")
         elif args.command == "similarity":
             r = similarity_experiment(args.task, args.episodes, args.updates, args.seed, args.preset, Path(args.out))
             print(similarity_table(r))

@@ -2528,6 +2528,50 @@ def test_sweep_with_bad_input_exits_2_and_writes_nothing(bad, tmp_path, capsys):
     assert not (tmp_path / "root").exists()
 
 
+def test_publish_copies_a_runs_record_with_its_whole_rows_and_never_shortens_one(tmp_path, capsys):
+    """experiments.py publish: config.json, run.json and the whole rows of metrics.jsonl, nothing
+    else of the run; again later, the rows it has since; a published record that is not a prefix of
+    the run's rows (a restarted run of the same name) is refused with nothing written."""
+    def make_run(root, rows, partial=""):
+        d = root / "cartpole_swingup__c2rl__beta1.5__seed0"
+        for sub in ("checkpoints", "episodes", "videos"):
+            (d / sub).mkdir(parents=True, exist_ok=True)
+        (d / "checkpoints" / "latest.pt").write_bytes(b"weights")
+        (d / "episodes" / "000000-500.npz").write_bytes(b"frames")
+        (d / "metrics.after_checkpoint.jsonl").write_text('{"env_steps": 9}\n')
+        (d / "config.json").write_text(json.dumps({"task": "cartpole_swingup", "method": "c2rl", "steps": 500000}))
+        (d / "run.json").write_text(json.dumps({"runs": [{"env_steps": 0, "commit": "e116968"}]}))
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + partial)
+        return d
+    rows = [{"env_steps": 0, "eval_return": 50.0}, {"env_steps": 1000, "train_return": 60.0}]
+    run, docs = make_run(tmp_path / "study", rows, '{"env_steps": 2000, "eval_ret'), tmp_path / "docs"
+    assert experiments.main(["publish", str(run), "--to", str(docs)]) == 0
+    out = docs / run.name
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "metrics.jsonl", "run.json"]
+    assert (out / "config.json").read_bytes() == (run / "config.json").read_bytes()
+    assert (out / "run.json").read_bytes() == (run / "run.json").read_bytes()
+    whole = "".join(json.dumps(r) + "\n" for r in rows)
+    assert (out / "metrics.jsonl").read_text() == whole  # the row being written is left out
+    assert "2 rows" in capsys.readouterr().out
+
+    with open(run / "metrics.jsonl", "a") as f:  # the run goes on: its row ends, another starts
+        f.write('urn": 70.0}\n{"env_steps": 3000}\n')
+    assert experiments.main(["publish", str(run), "--to", str(docs)]) == 0
+    assert (out / "metrics.jsonl").read_text() == whole + '{"env_steps": 2000, "eval_return": 70.0}\n{"env_steps": 3000}\n'
+    published = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    # a run of the same name started anew elsewhere: its rows would replace a longer record
+    restarted = make_run(tmp_path / "fresh", [{"env_steps": 0, "eval_return": 41.0}])
+    other = make_run(tmp_path / "other" / "x", rows).rename(tmp_path / "other" / "reacher_easy__c2rl__beta1.5__seed0")
+    capsys.readouterr()
+    assert experiments.main(["publish", str(other), str(restarted), "--to", str(docs)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("experiments: error:") and len(err.strip().splitlines()) == 1 and "prefix" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == published
+    assert not (docs / other.name).exists()  # checked before anything is written
+    assert experiments.main(["publish", str(run), "--to", str(run.parent)]) == 2  # onto itself
+
+
 def test_experiments_plot_groups_seeds_into_mean_and_std(tmp_path):
     for seed, offset in ((0, 0.0), (1, 10.0)):
         d = tmp_path / f"s{seed}"
