@@ -133,7 +133,7 @@ def timed_precisions(device, asked_bf16: bool) -> tuple[tuple, str]:
                        "times slower (--bf16 times it anyway)")
 
 
-def main():
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="cpu | cuda")
@@ -146,6 +146,11 @@ def main():
                    help="time bf16 also where the device has no bf16 units (emulated there: many times slower)")
     p.add_argument("--profile", default=None, metavar="PRESET:PRECISION",
                    help="only print the per-operator profile of one update, e.g. paper:bf16")
+    return p
+
+
+def main():
+    p = build_parser()
     args = p.parse_args()
     if args.repeats < 1 or args.warmup < 0 or not 0 <= args.threads <= 4096:
         p.error("--repeats must be >= 1, --warmup >= 0 and --threads in [0, 4096]")

@@ -1158,7 +1158,7 @@ def profile_figure(run_dirs: list[Path], out: Path) -> Path:
 
 # --- CLI ----------------------------------------------------------------------------------------
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("plot", help="evaluation curves of run directories, mean ± std over seeds")
@@ -1214,6 +1214,11 @@ def main(argv=None) -> int:
     p.add_argument("--ray", default=None, metavar="ADDRESS", help="run each as a Ray task ('local' starts one)")
     p.add_argument("--seed-first", action="store_true",
                    help="order the runs seed by seed (all methods of one seed side by side under --parallel)")
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
     args, passthrough = parser.parse_known_args(argv)
     if passthrough and args.command != "sweep":
         parser.error(f"unrecognized arguments: {' '.join(passthrough)}")

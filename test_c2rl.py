@@ -14,6 +14,7 @@ import os
 import pickle
 import re
 import shutil
+import shlex
 import signal
 import subprocess
 import sys
@@ -88,6 +89,46 @@ def test_ci_runs_exactly_the_readmes_test_command():
     assert len(command) == 1 and "-n 2" in command[0]  # two workers, one per core of a 2-core machine
     ci = [line.strip() for line in (HERE / ".ci" / "run").read_text().splitlines() if line.strip()]
     assert ci[-1] == command[0]
+
+
+def readme_commands() -> list[list[str]]:
+    """Every `python c2rl.py | experiments.py | bench_c2rl.py ...` command the README shows, in its
+    bash blocks and inline, as [program, *argv]."""
+    text = (HERE / "README.md").read_text()
+    lines = [line for block in re.findall(r"```bash\n(.*?)```", text, re.S)
+             for line in block.replace("\\\n", " ").splitlines()]
+    lines += [" ".join(m.split()) for m in re.findall(r"`(python \w+\.py[^`]*)`", text)]
+    argvs = [shlex.split(line, comments=True) for line in lines]
+    return [argv[1:] for argv in argvs
+            if argv[:1] == ["python"] and argv[1:2] in (["c2rl.py"], ["experiments.py"], ["bench_c2rl.py"])]
+
+
+def test_every_command_the_readme_shows_takes_the_codes_own_flags():
+    """Each README command parses with its program's own parser (a sweep's flags for c2rl.py through
+    c2rl's parser and validation too), so a flag renamed in the code and not in the README fails
+    here; commands with a placeholder "..." or --help are only counted."""
+    commands = readme_commands()
+    count = {p: sum(c[0] == p for c in commands) for p in ("c2rl.py", "experiments.py", "bench_c2rl.py")}
+    assert count["c2rl.py"] >= 5 and count["experiments.py"] >= 20 and count["bench_c2rl.py"] >= 4, count
+    for program, *argv in commands:
+        if "..." in argv or "--help" in argv:
+            continue
+        shown = f"README: python {program} {' '.join(argv)}"
+        try:
+            if program == "c2rl.py":
+                parser, flags = c2rl.parse_flags(argv)
+                if "resume" not in flags:  # a placeholder run directory: the flags alone
+                    c2rl.parse_config(flags=(parser, flags))
+            elif program == "experiments.py":
+                args, passthrough = experiments.build_parser().parse_known_args(argv)
+                if args.command == "sweep":
+                    experiments.check_grid(args.tasks, args.methods, args.betas, args.seeds, passthrough)
+                else:
+                    assert not passthrough, f"{shown}: {passthrough} unknown"
+            else:
+                bench_c2rl.build_parser().parse_args(argv)
+        except (SystemExit, ValueError) as e:
+            pytest.fail(f"{shown}: {type(e).__name__} {e} (the parser's message: captured stderr)")
 
 
 # --- helpers and float64 oracles, written out by hand ---------------------------------------------
