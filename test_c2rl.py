@@ -13,8 +13,8 @@ import math
 import os
 import pickle
 import re
-import shutil
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
