@@ -895,16 +895,17 @@ def difference_cells(a, b) -> str:
 
 
 def comparison_table(run_dirs: list[Path]) -> str:
-    """C2RL − CVRL score per task and background with its 95% Welch-t interval over seeds."""
+    """C2RL − CVRL score per task, background and C2RL's β with its 95% Welch-t interval over
+    seeds: each β against CVRL on its own, never β's pooled."""
     groups = summary_groups(run_dirs)
-    lines = ["| task | background | seeds (C2RL, CVRL) | C2RL − CVRL score | 95% CI | reading |", "|-|-|-|-|-|-|"]
-    for task, bg in sorted({(k[0], k[1]) for k in groups}):
-        c2rl_runs = [r for k, v in groups.items() if k[:3] == (task, bg, "c2rl") for r in v]
-        cvrl_runs = [r for k, v in groups.items() if k[:3] == (task, bg, "cvrl") for r in v]
+    lines = ["| task | background | C2RL's β | seeds (C2RL, CVRL) | C2RL − CVRL score | 95% CI | reading |",
+             "|-|-|-|-|-|-|-|"]
+    for task, bg, beta in sorted({(k[0], k[1], k[3]) for k in groups if k[2] == "c2rl"}):
+        c2rl_runs, cvrl_runs = groups.get((task, bg, "c2rl", beta), []), groups.get((task, bg, "cvrl", None), [])
         if len(c2rl_runs) < 2 or len(cvrl_runs) < 2:
             continue
         cells = difference_cells([score(r["returns"]) for r in c2rl_runs], [score(r["returns"]) for r in cvrl_runs])
-        lines.append(f"| {task} | {bg} | {len(c2rl_runs)}, {len(cvrl_runs)} | {cells} |")
+        lines.append(f"| {task} | {bg} | {beta:g} | {len(c2rl_runs)}, {len(cvrl_runs)} | {cells} |")
     return "\n".join(lines)
 
 
@@ -971,7 +972,8 @@ def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) ->
     """Per task, background, env-step horizon and method, over the seeds that reached it: the score
     and the data efficiency (mean ± std, ddof 0, and the 95% t-interval of the mean), the gap of the
     training videos' score over the held-out one and, given `random` (random_curves), the score of
-    random actions on the same episodes; then C2RL − CVRL of both with Welch intervals."""
+    random actions on the same episodes; then C2RL − CVRL of both with Welch intervals, one row per
+    C2RL β."""
     groups = horizon_groups(run_dirs, horizons, random)
     ms = lambda x: f"{np.mean(x):.1f} ± {np.std(x):.1f}" if np.all(np.isfinite(x)) else "-"
     ci = lambda x: "[{:.1f}, {:.1f}]".format(*mean_ci(x)) if len(x) > 1 else "-"
@@ -986,14 +988,13 @@ def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) ->
         lines.append(f"| {key[0]} | {key[1]} | {key[4]} | {key[2]}{beta} | {len(points)} | {ms(values['score'])} | "
                      f"{ci(values['score'])} | {ms(values['efficiency'])} | {ci(values['efficiency'])} | "
                      f"{ms(gaps)} | {ms([p['score_random'] for p in points])} |")
-    lines += ["", "| task | background | env steps | seeds (C2RL, CVRL) | C2RL − CVRL score | 95% CI | reading | "
-              "C2RL − CVRL data efficiency | 95% CI | reading |", "|-|-|-|-|-|-|-|-|-|-|"]
-    for task, bg, h in sorted({(k[0], k[1], k[4]) for k in groups}):
-        pick = lambda method: [p for k, v in groups.items() if (k[0], k[1], k[2], k[4]) == (task, bg, method, h) for p in v]
-        a, b = pick("c2rl"), pick("cvrl")
-        if len(a) > 1 and len(b) > 1:
+    lines += ["", "| task | background | env steps | C2RL's β | seeds (C2RL, CVRL) | C2RL − CVRL score | 95% CI | "
+              "reading | C2RL − CVRL data efficiency | 95% CI | reading |", "|-|-|-|-|-|-|-|-|-|-|-|"]
+    for task, bg, h, beta in sorted({(k[0], k[1], k[4], k[3]) for k in groups if k[2] == "c2rl"}):
+        a, b = groups.get((task, bg, "c2rl", beta, h), []), groups.get((task, bg, "cvrl", None, h), [])
+        if len(a) > 1 and len(b) > 1:  # each β against CVRL on its own
             cells = [difference_cells([p[n] for p in a], [p[n] for p in b]) for n in ("score", "efficiency")]
-            lines.append(f"| {task} | {bg} | {h} | {len(a)}, {len(b)} | {cells[0]} | {cells[1]} |")
+            lines.append(f"| {task} | {bg} | {h} | {beta:g} | {len(a)}, {len(b)} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines)
 
 

@@ -2886,7 +2886,27 @@ def test_experiments_welch_interval_and_the_comparison_reading(tmp_path):
                                                        "seed": seed, "background": "natural"}))
             (d / "metrics.jsonl").write_text("".join(json.dumps({"env_steps": s, "eval_return": v}) + "\n" for s in (0, 1, 2)))
     table = experiments.comparison_table(sorted(tmp_path.iterdir()))
-    assert "| reacher_easy | natural | 3, 3 | 9.0 |" in table and ("C2RL ahead" if low > 0 else "not distinguishable") in table
+    assert "| reacher_easy | natural | 1.5 | 3, 3 | 9.0 |" in table and ("C2RL ahead" if low > 0 else "not distinguishable") in table
+
+
+def test_c2rl_minus_cvrl_is_one_row_per_beta_never_betas_pooled(tmp_path):
+    """A β sweep beside CVRL (the README's sweep command): each β is compared with CVRL on its own,
+    in the final table and at each horizon; pooling β = 0 (≈ 0) with β = 1.5 (≈ 100) would read
+    about 0 against CVRL's 50."""
+    runs = {("c2rl", 0.0): [0.0, 1.0, 2.0], ("c2rl", 1.5): [100.0, 101.0, 103.0], ("cvrl", None): [50.0, 52.0, 53.0]}
+    for (method, beta), values in runs.items():
+        for seed, v in enumerate(values):
+            cfg = {"task": "walker_walk", "method": method, "seed": seed, "steps": 200, **({"beta": beta} if beta is not None else {})}
+            write_run(tmp_path / f"{method}{beta}_{seed}", cfg, [{"env_steps": s, "eval_return": v} for s in (0, 100, 200)])
+    dirs = sorted(tmp_path.iterdir())
+    cvrl = runs[("cvrl", None)]
+    for table, prefix in ((experiments.comparison_table(dirs), "| walker_walk | standard |"),
+                          (experiments.horizon_table(dirs, [200]), "| walker_walk | standard | 200 |")):
+        rows = [l for l in table.splitlines() if l.startswith(prefix) and "3, 3" in l]
+        assert len(rows) == 2, table
+        for beta in (0.0, 1.5):
+            row = next(l for l in rows if l.startswith(f"{prefix} {beta:g} | 3, 3 |"))
+            assert experiments.difference_cells(runs[("c2rl", beta)], cvrl) in row
 
 
 def test_horizon_table_takes_each_run_as_it_stood_at_each_horizon(tmp_path):
@@ -2912,7 +2932,7 @@ def test_horizon_table_takes_each_run_as_it_stood_at_each_horizon(tmp_path):
                                            f"{np.mean(eff300):.1f} ± {np.std(eff300):.1f}"]
     assert row(300, "c2rl β=1.5")[9] == "1.5 ± 1.5"  # training videos above held-out by 3 × seed
     cvrl300 = [np.mean(curves[("cvrl", s)][1:]) for s in (0, 1)]
-    diff = next(l for l in lines if l.startswith("| cartpole_swingup | natural | 300 | 2, 2 |"))
+    diff = next(l for l in lines if l.startswith("| cartpole_swingup | natural | 300 | 1.5 | 2, 2 |"))
     assert experiments.difference_cells(at300, cvrl300) in diff
     assert experiments.difference_cells(eff300, [np.mean(curves[("cvrl", s)]) for s in (0, 1)]) in diff
     assert not any("| 400 |" in l for l in experiments.horizon_table(dirs, [400]).splitlines())  # nobody there yet
