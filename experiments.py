@@ -20,8 +20,9 @@
         actions on the runs' own episodes and published 100k scores beside them; what each run's
         actor and reward head did between the horizons, from its training rows
     python experiments.py publish RUN_DIR... --to ROOT
-        a run's record for docs/: config.json, run.json and the whole rows of metrics.jsonl in
-        ROOT/<run>/, never episodes or checkpoints; a record there is lengthened, never replaced
+        a run's record for docs/: config.json, run.json and the rows of metrics.jsonl that its
+        latest checkpoint covers (rows a resume never writes again) in ROOT/<run>/, never episodes
+        or checkpoints; a record there is lengthened, never replaced
     python experiments.py sweep --tasks T... --methods c2rl cvrl --betas 0 0.5 1.5 3 --seeds 0 1 2
                                 [--parallel N | --ray ADDRESS|local] [--logdir ROOT] [c2rl.py flags]
         the grid, one run directory each; finished runs are skipped, interrupted ones resumed;
@@ -209,30 +210,45 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
 RECORD = ("config.json", "run.json")  # with metrics.jsonl's whole rows: what docs/ keeps of a run
 
 
+def covered_rows(run_dir: Path) -> bytes:
+    """The rows of a run's metrics.jsonl that its latest checkpoint covers: the ones a resume keeps.
+    Rows written after that checkpoint are provisional: a stop sets them aside and the resumed run
+    writes them again (the same learning, its own timings). ValueError with one line when the run
+    has no checkpoint, or its rows there are not the ones the checkpoint wrote."""
+    counters = c2rl.load_checkpoint(run_dir, prefix="")["counters"]  # before the rows: they only grow
+    cut = counters.get("metrics_bytes", 0)
+    data = (Path(run_dir) / "metrics.jsonl").read_bytes()[:cut]
+    rows, last = c2rl.rows_and_last(data)
+    if len(data) < cut or not data.endswith(b"\n") or (rows, last) != (counters.get("metrics_rows"),
+                                                                       counters.get("metrics_last")):
+        raise ValueError(f"{run_dir}: metrics.jsonl is not what its checkpoint covers (edited by hand, "
+                         f"or the checkpoint is another run's)")
+    return data
+
+
 def publish(run_dirs: list[Path], root: Path) -> list[dict]:
-    """Copy each run's record to root/<run name>/: config.json, run.json and the whole rows of
-    metrics.jsonl (a row still being written is left out); never its episodes, checkpoints or
-    videos -> [{"dir", "rows", "env_steps"}]. Every run is checked before anything is written: a
-    record already there whose rows are not a prefix of the run's (a run of that name started
-    anew, or rows the run no longer has) is refused, so a copy can lengthen a record, never
-    replace it."""
+    """Copy each run's record to root/<run name>/: config.json, run.json and the rows of
+    metrics.jsonl its latest checkpoint covers (covered_rows: a published row is one the run can
+    never write again); never its episodes, checkpoints or videos -> [{"dir", "rows",
+    "env_steps"}]. Every run is checked before anything is written: a record already there whose
+    rows are not a prefix of the run's (a run of that name started anew, or rows the run no longer
+    has) is refused, so a copy can lengthen a record, never replace it."""
     plans = []
     for d in map(Path, run_dirs):
-        run = read_run(d)  # a c2rl run directory with valid rows
-        data = (d / "metrics.jsonl").read_bytes()
-        data = data[:data.rfind(b"\n") + 1]
+        read_run(d)  # a c2rl run directory with valid rows
         out = Path(root) / d.name
         if out.resolve() == d.resolve():
             raise ValueError(f"{d}: --to {root} is the run's own directory; give another ROOT")
-        if any(out == o for _, o, _, _ in plans):
+        if any(out == o for _, o, _ in plans):
             raise ValueError(f"{d}: two of the runs given are named {d.name}")
+        data = covered_rows(d)
         if not data:
-            raise ValueError(f"{d} has no whole row yet: nothing to publish")
+            raise ValueError(f"{d}: its checkpoint covers no row yet: nothing to publish")
         old = out / "metrics.jsonl"
         if old.exists() and not data.startswith(old.read_bytes()):
             raise ValueError(f"{old} is not a prefix of {d}'s rows (a run of that name started anew, "
                              f"or rows it no longer has): refused, nothing was written")
-        plans.append((d, out, data, run))
+        plans.append((d, out, data))
     if Path(root).exists() and not Path(root).is_dir():
         raise ValueError(f"--to {root} is a file, not a directory")
     try:
@@ -241,12 +257,13 @@ def publish(run_dirs: list[Path], root: Path) -> list[dict]:
     except OSError as e:
         raise ValueError(f"--to {root} cannot be written ({e.strerror or type(e).__name__})") from None
     done = []
-    for d, out, data, run in plans:
+    for d, out, data in plans:
         out.mkdir(exist_ok=True)
         for name in (n for n in RECORD if (d / n).exists()):
             c2rl.atomic_write(out / name, lambda tmp, src=d / name: tmp.write_bytes(src.read_bytes()))
         c2rl.atomic_write(out / "metrics.jsonl", lambda tmp, data=data: tmp.write_bytes(data))
-        done.append({"dir": out, "rows": data.count(b"\n"), "env_steps": run["env_steps"]})
+        last = json.loads(c2rl.rows_and_last(data)[1])["env_steps"]
+        done.append({"dir": out, "rows": data.count(b"\n"), "env_steps": last})
     return done
 
 
@@ -1201,8 +1218,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random", action="store_true",
                    help="also per task the score of random actions on the runs' own evaluation episodes (physics "
                         "only, minutes), beside the published 100k anchors")
-    p = sub.add_parser("publish", help="copy runs' config.json, run.json and whole metrics rows to ROOT/<run>/ "
-                                       "(never episodes or checkpoints; a record is lengthened, never replaced)")
+    p = sub.add_parser("publish", help="copy runs' config.json, run.json and the metrics rows their checkpoints cover "
+                                       "to ROOT/<run>/ (never episodes or checkpoints; a record is lengthened, "
+                                       "never replaced)")
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--to", required=True, metavar="ROOT", help="directory of the published records, e.g. docs/results/X")
     p = sub.add_parser("sweep", help="a grid of runs, locally or on Ray; unknown flags go to c2rl.py")

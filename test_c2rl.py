@@ -2569,41 +2569,63 @@ def test_sweep_with_bad_input_exits_2_and_writes_nothing(bad, tmp_path, capsys):
     assert not (tmp_path / "root").exists()
 
 
-def test_publish_copies_a_runs_record_with_its_whole_rows_and_never_shortens_one(tmp_path, capsys):
-    """experiments.py publish: config.json, run.json and the whole rows of metrics.jsonl, nothing
-    else of the run; again later, the rows it has since; a published record that is not a prefix of
-    the run's rows (a restarted run of the same name) is refused with nothing written."""
-    def make_run(root, rows, partial=""):
+def test_publish_copies_the_rows_a_checkpoint_covers_and_never_shortens_a_record(tmp_path, capsys):
+    """experiments.py publish: config.json, run.json and the rows of metrics.jsonl that the run's
+    latest checkpoint covers, nothing else of the run. Rows written after it are left out: a stop
+    sets them aside and the resumed run writes them again (the same learning, other timings), so a
+    published row is one the run can never rewrite. A published record that is not a prefix of the
+    run's covered rows (a restarted run of the same name) is refused with nothing written."""
+    def lines(rows):
+        return "".join(json.dumps(r) + "\n" for r in rows)
+
+    def checkpoint(d, covered):  # the counters RunDir.checkpoint records beside the run's state
+        data = lines(covered).encode()
+        rows, last = c2rl.rows_and_last(data)
+        counters = {"env_steps": 0, "metrics_bytes": len(data), "metrics_rows": rows, "metrics_last": last}
+        torch.save({"config": {"task": "cartpole_swingup"}, "agent": {}, "counters": counters},
+                   d / "checkpoints" / "latest.pt")
+
+    def make_run(root, rows, covered, partial=""):
         d = root / "cartpole_swingup__c2rl__beta1.5__seed0"
         for sub in ("checkpoints", "episodes", "videos"):
             (d / sub).mkdir(parents=True, exist_ok=True)
-        (d / "checkpoints" / "latest.pt").write_bytes(b"weights")
         (d / "episodes" / "000000-500.npz").write_bytes(b"frames")
         (d / "metrics.after_checkpoint.jsonl").write_text('{"env_steps": 9}\n')
         (d / "config.json").write_text(json.dumps({"task": "cartpole_swingup", "method": "c2rl", "steps": 500000}))
         (d / "run.json").write_text(json.dumps({"runs": [{"env_steps": 0, "commit": "e116968"}]}))
-        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + partial)
+        (d / "metrics.jsonl").write_text(lines(rows) + partial)
+        checkpoint(d, covered)
         return d
-    rows = [{"env_steps": 0, "eval_return": 50.0}, {"env_steps": 1000, "train_return": 60.0}]
-    run, docs = make_run(tmp_path / "study", rows, '{"env_steps": 2000, "eval_ret'), tmp_path / "docs"
+    rows = [{"env_steps": 0, "eval_return": 50.0}, {"env_steps": 1000, "train_return": 60.0, "collect_s": 5.7}]
+    run, docs = make_run(tmp_path / "study", rows, rows, '{"env_steps": 2000, "eval_ret'), tmp_path / "docs"
     assert experiments.main(["publish", str(run), "--to", str(docs)]) == 0
     out = docs / run.name
     assert sorted(p.name for p in out.iterdir()) == ["config.json", "metrics.jsonl", "run.json"]
     assert (out / "config.json").read_bytes() == (run / "config.json").read_bytes()
     assert (out / "run.json").read_bytes() == (run / "run.json").read_bytes()
-    whole = "".join(json.dumps(r) + "\n" for r in rows)
-    assert (out / "metrics.jsonl").read_text() == whole  # the row being written is left out
+    assert (out / "metrics.jsonl").read_text() == lines(rows)  # the row being written is left out
     assert "2 rows" in capsys.readouterr().out
 
-    with open(run / "metrics.jsonl", "a") as f:  # the run goes on: its row ends, another starts
-        f.write('urn": 70.0}\n{"env_steps": 3000}\n')
+    # the run goes on: its row ends and another is written, which no checkpoint covers yet
+    after = {"env_steps": 3000, "train_return": 70.0, "collect_s": 9.1}
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write('urn": 70.0}\n' + lines([after]))
+    covered = rows + [{"env_steps": 2000, "eval_return": 70.0}]
+    checkpoint(run, covered)
     assert experiments.main(["publish", str(run), "--to", str(docs)]) == 0
-    assert (out / "metrics.jsonl").read_text() == whole + '{"env_steps": 2000, "eval_return": 70.0}\n{"env_steps": 3000}\n'
+    assert (out / "metrics.jsonl").read_text() == lines(covered)
+
+    # stopped before the next checkpoint, resumed: the row is written again with its own timing
+    redone = [{**after, "collect_s": 9.4}, {"env_steps": 4000, "train_return": 72.0}]
+    (run / "metrics.jsonl").write_text(lines(covered + redone))
+    checkpoint(run, covered + redone)
+    assert experiments.main(["publish", str(run), "--to", str(docs)]) == 0
+    assert (out / "metrics.jsonl").read_text() == lines(covered + redone)
     published = {p.name: p.read_bytes() for p in out.iterdir()}
 
     # a run of the same name started anew elsewhere: its rows would replace a longer record
-    restarted = make_run(tmp_path / "fresh", [{"env_steps": 0, "eval_return": 41.0}])
-    other = make_run(tmp_path / "other" / "x", rows).rename(tmp_path / "other" / "reacher_easy__c2rl__beta1.5__seed0")
+    restarted = make_run(tmp_path / "fresh", rows[:1], rows[:1])
+    other = make_run(tmp_path / "other" / "x", rows, rows).rename(tmp_path / "other" / "reacher_easy__c2rl__beta1.5__seed0")
     capsys.readouterr()
     assert experiments.main(["publish", str(other), str(restarted), "--to", str(docs)]) == 2
     err = capsys.readouterr().err
@@ -2611,6 +2633,14 @@ def test_publish_copies_a_runs_record_with_its_whole_rows_and_never_shortens_one
     assert {p.name: p.read_bytes() for p in out.iterdir()} == published
     assert not (docs / other.name).exists()  # checked before anything is written
     assert experiments.main(["publish", str(run), "--to", str(run.parent)]) == 2  # onto itself
+
+    # rows that are not the ones the checkpoint covers (edited, or another run's checkpoint)
+    (run / "metrics.jsonl").write_text(lines(covered + [{"env_steps": 3000}] + redone[1:]))
+    assert experiments.main(["publish", str(run), "--to", str(docs)]) == 2
+    assert "checkpoint" in capsys.readouterr().err
+    (run / "checkpoints" / "latest.pt").unlink()  # no checkpoint: no row is settled yet
+    assert experiments.main(["publish", str(run), "--to", str(docs)]) == 2
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == published
 
 
 def test_experiments_plot_groups_seeds_into_mean_and_std(tmp_path):
