@@ -1781,6 +1781,20 @@ def interrupted_run(tmp_path, interrupted_once):
     return Path(shutil.copytree(interrupted_once, tmp_path / "run", symlinks=True))
 
 
+def test_publish_before_and_after_a_resume_lengthens_the_record_to_the_resumed_runs_rows(interrupted_run, tmp_path):
+    """The rows after the checkpoint are written again by the resume, with their own timings: a
+    record published before the stop holds none of them, so publishing after the resume lengthens
+    it to exactly the finished run's rows."""
+    docs = tmp_path / "docs"
+    assert experiments.main(["publish", str(interrupted_run), "--to", str(docs)]) == 0
+    record = docs / interrupted_run.name / "metrics.jsonl"
+    cut = c2rl.load_checkpoint(interrupted_run)["counters"]["metrics_bytes"]
+    assert record.read_bytes() == (interrupted_run / "metrics.jsonl").read_bytes()[:cut]
+    train(tiny_cfg(tmp_path, **INTERRUPT_RUN), interrupted_run, resume=True)
+    assert experiments.main(["publish", str(interrupted_run), "--to", str(docs)]) == 0
+    assert record.read_bytes() == (interrupted_run / "metrics.jsonl").read_bytes()
+
+
 def run_files(d: Path) -> dict:
     """{relative path: bytes} of a run directory's rows and episodes."""
     return {p.relative_to(d).as_posix(): p.read_bytes() for p in sorted(d.rglob("*"))
