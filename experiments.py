@@ -762,6 +762,15 @@ def mean_ci(x, level: float = 0.95) -> tuple[float, float]:
     return float(x.mean() - half), float(x.mean() + half)
 
 
+def mean_std(x) -> str:
+    """Values over seeds as "mean ± std" (ddof 0); one value alone, with no spread to give ("± 0.0"
+    would read as seeds that agree); "-" where any is missing."""
+    x = np.asarray(x, float)
+    if not len(x) or not np.all(np.isfinite(x)):
+        return "-"
+    return f"{x[0]:.1f}" if len(x) == 1 else f"{x.mean():.1f} ± {x.std():.1f}"
+
+
 def summary_table(run_dirs: list[Path]) -> str:
     """Per task, background, method and β over seeds (mean ± std, std with ddof 0): the score (mean
     of the last three evaluations) and the 95% t-interval of its mean, the best and the final
@@ -770,7 +779,6 @@ def summary_table(run_dirs: list[Path]) -> str:
     groups = summary_groups(run_dirs)
     lines = ["| task | background | method | β | seeds | env steps | score (last 3) | 95% CI | best | final | "
              "score, training videos |", "|-|-|-|-|-|-|-|-|-|-|-|"]
-    ms = lambda x: f"{np.mean(x):.1f} ± {np.std(x):.1f}"
     for key in sorted(groups, key=str):
         runs = groups[key]
         scores = [score(r["returns"]) for r in runs]
@@ -778,8 +786,8 @@ def summary_table(run_dirs: list[Path]) -> str:
         train = [score(r["returns_train"]) for r in runs]
         steps = min(int(r["steps"][-1]) for r in runs)
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {'-' if key[3] is None else f'{key[3]:g}'} | {len(runs)} | "
-                     f"{steps} | {ms(scores)} | {ci} | {ms([r['returns'].max() for r in runs])} | "
-                     f"{ms([r['returns'][-1] for r in runs])} | {ms(train) if np.all(np.isfinite(train)) else '-'} |")
+                     f"{steps} | {mean_std(scores)} | {ci} | {mean_std([r['returns'].max() for r in runs])} | "
+                     f"{mean_std([r['returns'][-1] for r in runs])} | {mean_std(train)} |")
     unfinished = [r for r in map(read_run, run_dirs) if not r["finished"]]
     if unfinished:
         lines.append("\nLeft out, unfinished: " + ", ".join(
@@ -950,7 +958,7 @@ def evidence_table(run_dirs: list[Path], random: dict | None = None) -> str:
         (dreamer, dreamer_std), curl = ANCHORS_100K.get(key[0], ((None, None), None))
         anchors = (f"{dreamer} ± {dreamer_std} | {curl}" if key[1] == "standard" and dreamer is not None else "- | -")
         name = key[2] + ("" if key[3] is None else f" β={key[3]:g}")
-        lines.append(f"| {key[0]} | {key[1]} | {name} | {len(runs)} | {np.mean(scores):.1f} ± {np.std(scores):.1f} | {ci} | "
+        lines.append(f"| {key[0]} | {key[1]} | {name} | {len(runs)} | {mean_std(scores)} | {ci} | "
                      f"{', '.join(f'{x:.1f}' for x in scores)} | {np.mean([r['wall_s'] for r in runs]) / 60:.1f} | "
                      f"{f'{np.mean(chance):.1f}' if chance else '-'} | {anchors} |")
     return "\n".join(lines)
@@ -992,7 +1000,6 @@ def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) ->
     random actions on the same episodes; then C2RL − CVRL of both with Welch intervals, one row per
     C2RL β."""
     groups = horizon_groups(run_dirs, horizons, random)
-    ms = lambda x: f"{np.mean(x):.1f} ± {np.std(x):.1f}" if np.all(np.isfinite(x)) else "-"
     ci = lambda x: "[{:.1f}, {:.1f}]".format(*mean_ci(x)) if len(x) > 1 else "-"
     lines = ["| task | background | env steps | method | seeds | score (last 3) | 95% CI | data efficiency (mean of "
              "evaluations) | 95% CI | training videos − held-out score | random actions, same episodes |",
@@ -1002,9 +1009,9 @@ def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) ->
         values = {name: [p[name] for p in points] for name in ("score", "efficiency")}
         gaps = [p["score_train"] - p["score"] for p in points]
         beta = "" if key[3] is None else f" β={key[3]:g}"
-        lines.append(f"| {key[0]} | {key[1]} | {key[4]} | {key[2]}{beta} | {len(points)} | {ms(values['score'])} | "
-                     f"{ci(values['score'])} | {ms(values['efficiency'])} | {ci(values['efficiency'])} | "
-                     f"{ms(gaps)} | {ms([p['score_random'] for p in points])} |")
+        lines.append(f"| {key[0]} | {key[1]} | {key[4]} | {key[2]}{beta} | {len(points)} | {mean_std(values['score'])} | "
+                     f"{ci(values['score'])} | {mean_std(values['efficiency'])} | {ci(values['efficiency'])} | "
+                     f"{mean_std(gaps)} | {mean_std([p['score_random'] for p in points])} |")
     lines += ["", "| task | background | env steps | C2RL's β | seeds (C2RL, CVRL) | C2RL − CVRL score | 95% CI | "
               "reading | C2RL − CVRL data efficiency | 95% CI | reading |", "|-|-|-|-|-|-|-|-|-|-|-|"]
     for task, bg, h, beta in sorted({(k[0], k[1], k[4], k[3]) for k in groups if k[2] == "c2rl"}):

@@ -2768,6 +2768,22 @@ def test_experiments_curve_of_seeds_evaluated_at_different_steps_and_the_summary
     assert cells[9] == "20.0 ± 10.0"  # final: 30 and 10
 
 
+def test_a_group_of_one_seed_shows_its_value_alone_never_a_spread_of_zero(tmp_path):
+    """One seed has no spread over seeds: its cells give the value alone ("± 0.0" would read as
+    seeds that agree), in the summary, the evidence and the horizon tables."""
+    d = tmp_path / "cartpole_swingup__c2rl__beta1.5__seed0"
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({"task": "cartpole_swingup", "method": "c2rl", "beta": 1.5,
+                                               "seed": 0, "steps": 2000}))
+    (d / "metrics.jsonl").write_text("".join(json.dumps({"env_steps": s, "eval_return": r}) + "\n"
+                                             for s, r in ((0, 10.0), (1000, 20.0), (2000, 60.0))))
+    tables = [experiments.summary_table([d]), experiments.evidence_table([d]),
+              experiments.horizon_table([d], [2000])]
+    for table in tables:
+        row = [c.strip() for c in [line for line in table.splitlines() if "cartpole_swingup" in line][0].split("|")]
+        assert "30.0" in row and not any(c.endswith("± 0.0") for c in row), row  # score: (10 + 20 + 60) / 3
+
+
 def test_baseline_plays_the_runs_own_evaluation_episodes(tmp_path, monkeypatch, capsys):
     # an agent that evaluates with a constant action: the baseline of that action must reproduce its
     # evaluation returns, evaluation by evaluation (same seeds, same episodes, same initial states)
