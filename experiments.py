@@ -207,7 +207,7 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
 
 # --- publishing a run's record --------------------------------------------------------------------
 
-RECORD = ("config.json", "run.json")  # with metrics.jsonl's whole rows: what docs/ keeps of a run
+RECORD = ("config.json", "run.json")  # with the rows a checkpoint covers: what docs/ keeps of a run
 
 
 def covered_rows(run_dir: Path) -> bytes:
@@ -219,8 +219,9 @@ def covered_rows(run_dir: Path) -> bytes:
     cut = counters.get("metrics_bytes", 0)
     data = (Path(run_dir) / "metrics.jsonl").read_bytes()[:cut]
     rows, last = c2rl.rows_and_last(data)
-    if len(data) < cut or not data.endswith(b"\n") or (rows, last) != (counters.get("metrics_rows"),
-                                                                       counters.get("metrics_last")):
+    recorded = {"metrics_rows": rows, "metrics_last": last}  # older checkpoints record neither
+    if len(data) < cut or (cut and not data.endswith(b"\n")) or any(
+            counters.get(k) not in (None, v) for k, v in recorded.items()):
         raise ValueError(f"{run_dir}: metrics.jsonl is not what its checkpoint covers (edited by hand, "
                          f"or the checkpoint is another run's)")
     return data

@@ -2648,6 +2648,13 @@ def test_publish_copies_the_rows_a_checkpoint_covers_and_never_shortens_a_record
     assert not (docs / other.name).exists()  # checked before anything is written
     assert experiments.main(["publish", str(run), "--to", str(run.parent)]) == 2  # onto itself
 
+    # a checkpoint of an older version records the byte count alone
+    ckpt = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)
+    ckpt["counters"] = {"env_steps": 0, "metrics_bytes": ckpt["counters"]["metrics_bytes"]}
+    torch.save(ckpt, run / "checkpoints" / "latest.pt")
+    assert experiments.main(["publish", str(run), "--to", str(docs)]) == 0
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == published
+
     # rows that are not the ones the checkpoint covers (edited, or another run's checkpoint)
     (run / "metrics.jsonl").write_text(lines(covered + [{"env_steps": 3000}] + redone[1:]))
     assert experiments.main(["publish", str(run), "--to", str(docs)]) == 2
