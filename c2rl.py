@@ -1678,6 +1678,23 @@ def rows_and_last(data: bytes) -> tuple[int, str]:
     return data.count(b"\n"), data[data.rfind(b"\n", 0, end) + 1:end].decode("utf-8", "replace")
 
 
+def covered_rows(data: bytes, counters: dict) -> tuple[bytes, str]:
+    """metrics.jsonl's bytes and a checkpoint's counters -> (the rows the checkpoint covers, "" or
+    why they are not the rows it wrote): the file is at least as long as the checkpoint's byte
+    count, which falls on a row boundary, and (checkpoints that record them) the row count and the
+    last covered row match. A hand edit before the cut, or another run's checkpoint, is caught."""
+    cut = counters.get("metrics_bytes", 0)
+    covered = data[:cut]
+    rows, last = rows_and_last(covered)
+    why = (f"it has {len(data)} bytes, fewer than the {cut} the checkpoint covers" if len(data) < cut
+           else "the checkpoint's cut falls inside a row" if cut and not covered.endswith(b"\n") else
+           f"it holds {rows} rows there, the checkpoint wrote {counters['metrics_rows']}"
+           if counters.get("metrics_rows") and rows != counters["metrics_rows"] else
+           f"row {rows} differs from the one the checkpoint covers"
+           if counters.get("metrics_last") and last != counters["metrics_last"] else "")
+    return covered, why
+
+
 LOCK = ".lock"  # in every run directory: held (flock) by the one process writing it
 
 
@@ -1872,19 +1889,11 @@ class RunDir:
         counters["metrics_bytes"] = data.rfind(b"\n") + 1  # whole rows only
 
     def check_covered_rows(self, counters: dict):
-        """The rows the checkpoint covers must be the rows it wrote: its byte count falls on a row
-        boundary, and (checkpoints that record them) the row count and the last covered row match,
-        so a hand edit before that point or another run's checkpoint is refused, not cut mid-row."""
-        cut = counters["metrics_bytes"]
-        if not cut:
+        """The rows the checkpoint covers must be the rows it wrote (covered_rows), so a hand edit
+        before that point or another run's checkpoint is refused, not cut mid-row."""
+        if not counters["metrics_bytes"]:
             return
-        data = self.metrics.read_bytes()[:cut]
-        rows, last = rows_and_last(data)
-        why = ("the checkpoint's cut falls inside a row" if not data.endswith(b"\n") else
-               f"it holds {rows} rows there, the checkpoint wrote {counters['metrics_rows']}"
-               if counters.get("metrics_rows") and rows != counters["metrics_rows"] else
-               f"row {rows} differs from the one the checkpoint covers"
-               if counters.get("metrics_last") and last != counters["metrics_last"] else "")
+        why = covered_rows(self.metrics.read_bytes(), counters)[1]
         if why:
             raise BadInput(f"--resume {self.path}: metrics.jsonl is not what its checkpoint "
                              f"covers ({why}; edited by hand, or the checkpoint is another run's); "

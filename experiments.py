@@ -210,26 +210,22 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
 RECORD = ("config.json", "run.json")  # with the rows a checkpoint covers: what docs/ keeps of a run
 
 
-def covered_rows(run_dir: Path) -> bytes:
+def settled_rows(run_dir: Path) -> bytes:
     """The rows of a run's metrics.jsonl that its latest checkpoint covers: the ones a resume keeps.
     Rows written after that checkpoint are provisional: a stop sets them aside and the resumed run
     writes them again (the same learning, its own timings). ValueError with one line when the run
-    has no checkpoint, or its rows there are not the ones the checkpoint wrote."""
+    has no checkpoint, or its rows there are not the ones the checkpoint wrote (c2rl.covered_rows)."""
     counters = c2rl.load_checkpoint(run_dir, prefix="")["counters"]  # before the rows: they only grow
-    cut = counters.get("metrics_bytes", 0)
-    data = (Path(run_dir) / "metrics.jsonl").read_bytes()[:cut]
-    rows, last = c2rl.rows_and_last(data)
-    recorded = {"metrics_rows": rows, "metrics_last": last}  # older checkpoints record neither
-    if len(data) < cut or (cut and not data.endswith(b"\n")) or any(
-            counters.get(k) not in (None, v) for k, v in recorded.items()):
-        raise ValueError(f"{run_dir}: metrics.jsonl is not what its checkpoint covers (edited by hand, "
-                         f"or the checkpoint is another run's)")
+    data, why = c2rl.covered_rows((Path(run_dir) / "metrics.jsonl").read_bytes(), counters)
+    if why:
+        raise ValueError(f"{run_dir}: metrics.jsonl is not what its checkpoint covers ({why}; edited "
+                         f"by hand, or the checkpoint is another run's)")
     return data
 
 
 def publish(run_dirs: list[Path], root: Path) -> list[dict]:
     """Copy each run's record to root/<run name>/: config.json, run.json and the rows of
-    metrics.jsonl its latest checkpoint covers (covered_rows: a published row is one the run can
+    metrics.jsonl its latest checkpoint covers (settled_rows: a published row is one the run can
     never write again); never its episodes, checkpoints or videos -> [{"dir", "rows",
     "env_steps"}]. Every run is checked before anything is written: a record already there whose
     rows are not a prefix of the run's (a run of that name started anew, or rows the run no longer
@@ -242,7 +238,7 @@ def publish(run_dirs: list[Path], root: Path) -> list[dict]:
             raise ValueError(f"{d}: --to {root} is the run's own directory; give another ROOT")
         if any(out == o for _, o, _ in plans):
             raise ValueError(f"{d}: two of the runs given are named {d.name}")
-        data = covered_rows(d)
+        data = settled_rows(d)
         if not data:
             raise ValueError(f"{d}: its checkpoint covers no row yet: nothing to publish")
         old = out / "metrics.jsonl"

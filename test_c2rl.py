@@ -1848,6 +1848,34 @@ def other_last_digit(line: bytes) -> bytes:
     return line[:i] + (b"1" if line[i:i + 1] != b"1" else b"2") + line[i + 1:]
 
 
+@settings(max_examples=60, deadline=None)
+@given(values=st.lists(st.integers(0, 10**6), min_size=1, max_size=8, unique=True), data=st.data())
+def test_covered_rows_are_the_rows_a_checkpoint_wrote_and_every_edit_before_its_cut_is_named(values, data):
+    """c2rl.covered_rows, the one check a resume and experiments.py publish share: with the counters
+    a checkpoint records after k rows, the file's first k rows come back whatever was written
+    after them; a shorter file, a cut inside a row, a row added or changed before the cut each
+    give a reason; a checkpoint that records the byte count alone is checked on that alone."""
+    lines = [json.dumps({"env_steps": v, "loss": v / 7}).encode() + b"\n" for v in values]
+    k = data.draw(st.integers(1, len(lines)))
+    covered = b"".join(lines[:k])
+    rows, last = c2rl.rows_and_last(covered)
+    counters = {"metrics_bytes": len(covered), "metrics_rows": rows, "metrics_last": last}
+    full = b"".join(lines) + data.draw(st.sampled_from([b"", b'{"env_steps": 9']))  # a row being written
+    assert c2rl.covered_rows(full, counters) == (covered, "")
+    assert c2rl.covered_rows(full, {"metrics_bytes": len(covered)}) == (covered, "")
+    assert c2rl.covered_rows(b"", {"metrics_bytes": 0}) == (b"", "")
+    edits = {"shorter": covered[:-1],
+             "cut inside a row": b"x" + full,
+             "a row added before the cut": b'{"env_steps": -1}\n' + full,  # rows differ: the count or the last shows it
+             "the last covered row changed": b"".join(lines[:k - 1]) + other_last_digit(lines[k - 1]) + full[len(covered):]}
+    if k > 1:  # the same bytes and the same last row, other rows: only the count shows it
+        edits["blank lines for the rows before the last"] = b"\n" * len(b"".join(lines[:k - 1])) + full[len(covered) - len(lines[k - 1]):]
+    for edit, edited in edits.items():
+        assert c2rl.covered_rows(edited, counters)[1], edit
+    for edited in (b"x" + full, b"".join(lines[:k - 1])):  # the byte count alone: a cut inside a row, fewer rows
+        assert c2rl.covered_rows(edited, {"metrics_bytes": len(covered)})[1]
+
+
 @pytest.mark.parametrize("edit", ["a duplicated row", "a blank line", "CRLF line endings", "a changed row"])
 def test_rows_changed_before_the_checkpoints_cut_are_refused_not_cut_mid_row(edit, interrupted_run, capsys):
     path = interrupted_run / "metrics.jsonl"
