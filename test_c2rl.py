@@ -1659,9 +1659,11 @@ def test_run_sigterm_writes_a_checkpoint_and_the_run_resumes(tmp_path):
     while time.time() < deadline and not ((run / "metrics.jsonl").exists() and checkpointed_steps() > 0 and
                                           any("loss_sscl" in r for r in read_metrics(run))):
         time.sleep(0.05)
+    sent = checkpointed_steps()
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "SIGTERM" in err and "Traceback" not in err
+    assert proc.returncode == 130 and "SIGTERM" in err and "Traceback" not in err, (
+        f"exit {proc.returncode}, SIGTERM sent at checkpoint {sent}; stderr ends: {err[-1500:]}")
     steps = c2rl.load_checkpoint(run)["counters"]["env_steps"]
     assert steps > 0
     assert c2rl.main(["--resume", str(run), "--threads", "1", "--steps", str(steps + 200)]) == 0
