@@ -1475,10 +1475,18 @@ def _interrupt(signum, frame):
         raise Interrupted(SIGNALS_RECEIVED[0])
 
 
+def stop_if_signalled():
+    """Interrupted if a signal came but its Interrupted did not: a handler that runs inside a
+    __del__ (numpy's zip writer and subprocess.Popen have one) raises where CPython only prints
+    "Exception ignored", so the loop asks again before each checkpoint."""
+    if SIGNALS_RECEIVED:
+        raise Interrupted(SIGNALS_RECEIVED[0])
+
+
 @contextlib.contextmanager
 def interruptible():
     """The one place signal handlers are installed: inside, SIGINT and SIGTERM raise Interrupted
-    (the first one); the handlers found are restored after."""
+    (the first one); the handlers found are restored after, and the signals forgotten."""
     SIGNALS_RECEIVED.clear()
     previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -1486,6 +1494,7 @@ def interruptible():
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        SIGNALS_RECEIVED.clear()
 
 
 def main(argv=None) -> int:
@@ -2164,6 +2173,7 @@ class Bookkeeping:
         self._elapsed()
 
     def checkpoint(self):
+        stop_if_signalled()  # a stop whose Interrupted was lost never passes a checkpoint
         self.rundir.checkpoint(self.run, self.log, self.wall())
         self._elapsed()
 

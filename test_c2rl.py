@@ -1763,6 +1763,31 @@ def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, t
     assert steps["losses/sscl"] == [r["env_steps"] for r in uninterrupted if "loss_sscl" in r]  # each step once
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the swallowing, printed
+def test_run_a_signal_whose_interrupt_a_finalizer_swallowed_stops_the_run_at_its_next_checkpoint(
+        tmp_path, monkeypatch, uninterrupted):
+    """A handler that runs inside a __del__ (numpy's zip writers and subprocess.Popen have one)
+    raises where CPython only prints it: the run must still stop, before it checkpoints again."""
+    class SignalWhenCollected:
+        def __del__(self):
+            signal.raise_signal(signal.SIGTERM)
+    real, calls = c2rl.save_episode, []
+
+    def save_episode(*a, **k):
+        real(*a, **k)
+        calls.append(a[1])
+        if len(calls) == 3:  # the third episode (env steps 200-300) is saved, then the signal
+            SignalWhenCollected()
+    monkeypatch.setattr(c2rl, "save_episode", save_episode)
+    cfg, logdir = tiny_cfg(tmp_path, **INTERRUPT_RUN), tmp_path / "run"
+    with c2rl.interruptible(), pytest.raises(c2rl.Interrupted, match="SIGTERM at env step 300"):
+        train(cfg, logdir)
+    assert c2rl.load_checkpoint(logdir)["counters"]["env_steps"] == 200  # none written after it
+    monkeypatch.undo()
+    train(cfg, logdir, resume=True)
+    assert rows_without_wall(logdir) == uninterrupted
+
+
 @pytest.fixture(scope="module")
 def interrupted_once(tmp_path_factory):
     """A tiny run stopped by SIGINT in the middle of its last training phase (the one after env
