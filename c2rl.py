@@ -1477,8 +1477,8 @@ def _interrupt(signum, frame):
 
 def stop_if_signalled():
     """Interrupted if a signal came but its Interrupted did not: a handler that runs inside a
-    __del__ (numpy's zip writer and subprocess.Popen have one) raises where CPython only prints
-    "Exception ignored", so the loop asks again before each checkpoint."""
+    __del__ (numpy's zip writer and subprocess.Popen have one) raises where CPython can only drop
+    the exception, so the loop asks again before each checkpoint."""
     if SIGNALS_RECEIVED:
         raise Interrupted(SIGNALS_RECEIVED[0])
 
@@ -1486,14 +1486,18 @@ def stop_if_signalled():
 @contextlib.contextmanager
 def interruptible():
     """The one place signal handlers are installed: inside, SIGINT and SIGTERM raise Interrupted
-    (the first one); the handlers found are restored after, and the signals forgotten."""
+    (the first one), and an Interrupted that a __del__ dropped prints no traceback (the stop comes
+    at the next checkpoint); the handlers found are restored after, and the signals forgotten."""
     SIGNALS_RECEIVED.clear()
     previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda u: None if isinstance(u.exc_value, Interrupted) else hook(u)
     try:
         yield
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        sys.unraisablehook = hook
         SIGNALS_RECEIVED.clear()
 
 

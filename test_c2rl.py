@@ -1763,11 +1763,11 @@ def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, t
     assert steps["losses/sscl"] == [r["env_steps"] for r in uninterrupted if "loss_sscl" in r]  # each step once
 
 
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the swallowing, printed
 def test_run_a_signal_whose_interrupt_a_finalizer_swallowed_stops_the_run_at_its_next_checkpoint(
         tmp_path, monkeypatch, uninterrupted):
     """A handler that runs inside a __del__ (numpy's zip writers and subprocess.Popen have one)
-    raises where CPython only prints it: the run must still stop, before it checkpoints again."""
+    raises where CPython can only drop it: the run must still stop, before it checkpoints again,
+    and print no traceback for the dropped exception."""
     class SignalWhenCollected:
         def __del__(self):
             signal.raise_signal(signal.SIGTERM)
@@ -1779,9 +1779,12 @@ def test_run_a_signal_whose_interrupt_a_finalizer_swallowed_stops_the_run_at_its
         if len(calls) == 3:  # the third episode (env steps 200-300) is saved, then the signal
             SignalWhenCollected()
     monkeypatch.setattr(c2rl, "save_episode", save_episode)
+    dropped = []  # what CPython would print as "Exception ignored in ... Traceback"
+    monkeypatch.setattr(sys, "unraisablehook", dropped.append)
     cfg, logdir = tiny_cfg(tmp_path, **INTERRUPT_RUN), tmp_path / "run"
     with c2rl.interruptible(), pytest.raises(c2rl.Interrupted, match="SIGTERM at env step 300"):
         train(cfg, logdir)
+    assert dropped == [] and sys.unraisablehook == dropped.append
     assert c2rl.load_checkpoint(logdir)["counters"]["env_steps"] == 200  # none written after it
     monkeypatch.undo()
     train(cfg, logdir, resume=True)
