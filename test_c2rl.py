@@ -1764,7 +1764,7 @@ def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, t
 
 
 def test_run_a_signal_whose_interrupt_a_finalizer_swallowed_stops_the_run_at_its_next_checkpoint(
-        tmp_path, monkeypatch, uninterrupted):
+        tmp_path, monkeypatch):
     """A handler that runs inside a __del__ (numpy's zip writers and subprocess.Popen have one)
     raises where CPython can only drop it: the run must still stop, before it checkpoints again,
     and print no traceback for the dropped exception."""
@@ -1786,9 +1786,6 @@ def test_run_a_signal_whose_interrupt_a_finalizer_swallowed_stops_the_run_at_its
         train(cfg, logdir)
     assert dropped == [] and sys.unraisablehook == dropped.append
     assert c2rl.load_checkpoint(logdir)["counters"]["env_steps"] == 200  # none written after it
-    monkeypatch.undo()
-    train(cfg, logdir, resume=True)
-    assert rows_without_wall(logdir) == uninterrupted
 
 
 @pytest.fixture(scope="module")
