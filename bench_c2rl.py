@@ -12,7 +12,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import resource
 import signal
 import sys
@@ -174,7 +173,7 @@ def main():
             p.error(f"--profile must be paper|cpu:fp32|bf16, not {args.profile!r}")
         print(profile_update(preset, precision, device, args.warmup))
         return
-    r = {"machine": f"{platform.processor() or platform.machine()}, {threads} CPU threads"
+    r = {"machine": f"{c2rl.cpu_identity()['cpu']}, {threads} CPU threads"
                     + (f", {torch.cuda.get_device_name()}" if device.type == "cuda" else ""),
          "device": str(device), "busy_cores_at_start": busy}
     auto, why = c2rl.resolve_precision("auto", device)

@@ -1994,6 +1994,26 @@ def installed_version(name: str) -> str | None:
         return None
 
 
+def cpu_identity(cpuinfo: str | None = None) -> dict:
+    """/proc/cpuinfo's first processor (or the text given) -> {"cpu": its model name with the x86
+    family and model, which tell apart VMs that share a name ("AMD EPYC" is Zen 1 at family 23 and
+    Zen 3 at family 25), "cpu_flags": the flags that decide bf16 and fp32 speed}."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    fields = {}
+    for line in cpuinfo.split("\n\n")[0].splitlines():
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name") or platform.processor() or platform.machine()
+    if fields.get("cpu family") and fields.get("model"):
+        name += f" (family {fields['cpu family']}, model {fields['model']})"
+    flags = set(fields.get("flags", "").split())
+    return {"cpu": name, "cpu_flags": {f: f in flags for f in ("amx_bf16", "avx512_bf16", "avx512f", "avx2")}}
+
+
 def provenance(device: torch.device, precision: str) -> dict:
     """What produced a run: the code's git commit and whether its tracked files had local changes
     (None outside a git checkout), torch, Python, PHYSICS_PACKAGES' versions, the CPU model and
@@ -2010,18 +2030,9 @@ def provenance(device: torch.device, precision: str) -> dict:
         return out.stdout.strip() if out.returncode == 0 else None
     commit = git("rev-parse", "HEAD")
     changes = git("status", "--porcelain", "--untracked-files=no") if commit else None
-    try:
-        cpuinfo = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        cpuinfo = []
-    field_of = lambda key: next((line.split(":", 1)[1] for line in cpuinfo
-                                 if line.startswith(key)), "")
-    flags = set(field_of("flags").split())
     return {"commit": commit, "local_changes": None if changes is None else bool(changes),
             "torch": torch.__version__, "python": platform.python_version(),
-            **{name: installed_version(name) for name in PHYSICS_PACKAGES},
-            "cpu": field_of("model name").strip() or platform.processor() or platform.machine(),
-            "cpu_flags": {f: f in flags for f in ("amx_bf16", "avx512_bf16", "avx512f", "avx2")},
+            **{name: installed_version(name) for name in PHYSICS_PACKAGES}, **cpu_identity(),
             "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
             "device": str(device), "threads": torch.get_num_threads(), "precision": precision}
 

@@ -12,6 +12,7 @@ import json
 import math
 import os
 import pickle
+import platform
 import re
 import shlex
 import shutil
@@ -861,6 +862,18 @@ def test_provenance_says_whether_a_tracked_file_has_local_changes(tmp_path, monk
     assert c2rl.provenance(torch.device("cpu"), "fp32")["local_changes"] is True
     for name, dist in (("mujoco", "mujoco"), ("dm_control", "dm-control"), ("numpy", "numpy")):
         assert clean[name] == importlib.metadata.version(dist)
+
+
+def test_cpu_identity_names_family_and_model_which_a_model_name_alone_does_not():
+    # two VMs both read "AMD EPYC" (Zen 1: family 23, Zen 3: family 25) at a 2.5x different update speed
+    text = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
+            "model name\t: AMD EPYC\nflags\t\t: fpu avx2 fma\n\nprocessor\t: 1\ncpu family\t: 25\n")
+    cpu = c2rl.cpu_identity(text)
+    assert cpu["cpu"] == "AMD EPYC (family 25, model 1)"
+    assert cpu["cpu_flags"] == {"amx_bf16": False, "avx512_bf16": False, "avx512f": False, "avx2": True}
+    arm = c2rl.cpu_identity("processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd\n")
+    assert arm["cpu"] == (platform.processor() or platform.machine())  # no x86 fields: what platform says
+    assert not any(arm["cpu_flags"].values())
 
 
 def test_actor_diagnostics_are_finite_where_the_actions_round_to_the_box_edge():
