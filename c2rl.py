@@ -757,13 +757,10 @@ def plan_action(agent: Agent, deter, stoch, action, cfg: Config, noise: dict | N
 
 @functools.lru_cache(maxsize=None)
 def cpu_has_bf16_units() -> bool:
-    """AMX or AVX-512 BF16 in /proc/cpuinfo's flags; elsewhere torch emulates bf16, many times
-    slower."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text().split()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+    """AMX or AVX-512 BF16 in /proc/cpuinfo's flags (`cpu_identity`); elsewhere torch emulates
+    bf16, many times slower."""
+    flags = cpu_identity()["cpu_flags"]
+    return flags["amx_bf16"] or flags["avx512_bf16"]
 
 
 def resolve_precision(name: str, device: torch.device) -> tuple[str, str]:
