@@ -264,6 +264,41 @@ def publish(run_dirs: list[Path], root: Path) -> list[dict]:
     return done
 
 
+# --- whether a run repeated another -----------------------------------------------------------
+
+CLOCK = ("wall_s", "fps", "collect_s", "train_s", "eval_s")  # a row's clock readings: never the same twice
+
+
+def agreement(a: Path, b: Path) -> dict:
+    """How far two records of one run agree: rows compared in order, the shorter record's count; a
+    row agrees where every value but its clock readings (CLOCK) is equal, a value one row lacks
+    being a difference. -> {"compared", "agree": rows agreeing from the first on, "env_steps": the
+    last of those (None when none), "first_difference": None or {"row": its 1-based number,
+    "env_steps", "fields": {name: (a's value, b's; None where absent)}}}."""
+    rows_a, rows_b = read_run(a)["rows"], read_run(b)["rows"]
+    compared = min(len(rows_a), len(rows_b))
+    for i, (x, y) in enumerate(zip(rows_a, rows_b)):
+        fields = {k: (x.get(k), y.get(k)) for k in sorted((set(x) | set(y)) - set(CLOCK)) if x.get(k) != y.get(k)}
+        if fields:
+            return {"compared": compared, "agree": i, "env_steps": rows_a[i - 1]["env_steps"] if i else None,
+                    "first_difference": {"row": i + 1, "env_steps": x["env_steps"], "fields": fields}}
+    return {"compared": compared, "agree": compared,
+            "env_steps": rows_a[compared - 1]["env_steps"] if compared else None, "first_difference": None}
+
+
+def agreement_text(a: Path, b: Path, r: dict, shown: int = 4) -> str:
+    head = f"{a} and {b}"
+    if r["first_difference"] is None:
+        return f"{head} agree in all {r['compared']} rows compared (to {r['env_steps']} env steps), timings aside"
+    d = r["first_difference"]
+    agree = (f"agree in rows 1-{r['agree']} (to {r['env_steps']} env steps), timings aside" if r["agree"]
+             else "agree in no row")
+    values = [f"{k} {x} vs {y}" for k, (x, y) in d["fields"].items()]
+    more = f" and {len(values) - shown} more" if len(values) > shown else ""
+    return (f"{head} {agree}; row {d['row']} ({d['env_steps']} env steps) of {r['compared']} compared differs: "
+            f"{', '.join(values[:shown])}{more}")
+
+
 # --- reference policies on a run's own evaluation episodes ------------------------------------
 
 class ConstantPolicy:
@@ -1227,6 +1262,9 @@ def build_parser() -> argparse.ArgumentParser:
                                        "never replaced)")
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--to", required=True, metavar="ROOT", help="directory of the published records, e.g. docs/results/X")
+    p = sub.add_parser("agree", help="how far two records of one run agree, row by row, timings aside: "
+                                     "exit 0 when every row compared does, 1 naming the first that does not")
+    p.add_argument("runs", nargs=2, metavar="RUN", help="two run directories (or published records)")
     p = sub.add_parser("sweep", help="a grid of runs, locally or on Ray; unknown flags go to c2rl.py")
     p.add_argument("--tasks", nargs="+", required=True)
     p.add_argument("--methods", nargs="+", default=["c2rl"], choices=["c2rl", "cvrl"])
@@ -1275,6 +1313,11 @@ def main(argv=None) -> int:
         elif args.command == "publish":
             for r in publish([Path(d) for d in args.runs], Path(args.to)):
                 print(f"published {r['dir']}: {r['rows']} rows, to {r['env_steps']} env steps")
+        elif args.command == "agree":
+            a, b = map(Path, args.runs)
+            r = agreement(a, b)
+            print(agreement_text(a, b, r))
+            return 0 if r["first_difference"] is None else 1
         elif args.command == "similarity":
             r = similarity_experiment(args.task, args.episodes, args.updates, args.seed, args.preset, Path(args.out))
             print(similarity_table(r))

@@ -1564,7 +1564,7 @@ def test_the_first_line_names_the_auto_preset_the_precision_and_why(tmp_path, ca
 
 # --- runs that survive: run directory, checkpoints, resume, determinism ---------------------------
 
-WALL = ("wall_s", "fps", "collect_s", "train_s", "eval_s")  # timings: never the same twice
+WALL = experiments.CLOCK  # timings: never the same twice
 
 
 def rows_without_wall(logdir):
@@ -2931,6 +2931,46 @@ def test_costs_are_the_phase_timings_of_a_runs_rows_per_5k_env_steps(tmp_path, c
     write_run(tmp_path / "old", {"task": "reacher_easy", "method": "c2rl", "seed": 0}, [{"env_steps": 0, "eval_return": 1.0}])
     assert experiments.costs(tmp_path / "old") == {} and "no phase timings" in experiments.costs_table([tmp_path / "old"])
     assert experiments.main(["costs", str(tmp_path / "r")]) == 0 and table in capsys.readouterr().out
+
+
+def test_agree_tells_a_run_repeated_exactly_from_one_that_parts_and_names_where(tmp_path, capsys):
+    """experiments.py agree A B: two records of one run agree in a row where every value but the
+    clock readings (experiments.CLOCK) is equal; it counts the rows that agree from the first on,
+    names the first that does not and the values that differ there, and exits 0 when every row
+    compared agrees, 1 when one does not (as cmp does). Rows past the shorter record are not
+    compared: a run repeated exactly and still running agrees with the longer record it repeats."""
+    config = {"task": "cartpole_swingup", "method": "cvrl", "seed": 2, "steps": 500000}
+    rows = [{"env_steps": 0, "eval_return": 41.249092, "eval_return_train": 59.037781, "eval_s": 9.75, "wall_s": 10.67},
+            {"env_steps": 1000, "train_return": 152.307083, "action_std": 0.545003, "collect_s": 0.38},
+            {"env_steps": 5000, "loss_model": 10.709564, "kl": 1.651006, "fps": 71.97, "updates": 70, "train_s": 56.71}]
+    write_run(tmp_path / "lost", config, rows)
+    other_clock = [{k: v * 1.5 if k in experiments.CLOCK else v for k, v in r.items()} for r in rows]
+    write_run(tmp_path / "anew", config, other_clock[:2])  # shorter, every timing another
+    assert experiments.agreement(tmp_path / "lost", tmp_path / "anew") == {
+        "compared": 2, "agree": 2, "env_steps": 1000, "first_difference": None}
+    assert experiments.main(["agree", str(tmp_path / "lost"), str(tmp_path / "anew")]) == 0
+    assert "agree in all 2 rows compared (to 1000 env steps)" in capsys.readouterr().out
+
+    parted = [*other_clock[:2], {**other_clock[2], "loss_model": 10.709565, "kl": 1.651006}]
+    write_run(tmp_path / "elsewhere", config, parted)  # the seventh significant figure of one loss
+    assert experiments.agreement(tmp_path / "lost", tmp_path / "elsewhere") == {
+        "compared": 3, "agree": 2, "env_steps": 1000,
+        "first_difference": {"row": 3, "env_steps": 5000, "fields": {"loss_model": (10.709564, 10.709565)}}}
+    assert experiments.main(["agree", str(tmp_path / "lost"), str(tmp_path / "elsewhere")]) == 1
+    out = capsys.readouterr().out
+    assert "agree in rows 1-2 (to 1000 env steps)" in out and "row 3 (5000 env steps)" in out
+    assert "loss_model 10.709564 vs 10.709565" in out
+
+    missing = [{k: v for k, v in rows[0].items() if k != "eval_return_train"}]  # a value one of them lacks
+    write_run(tmp_path / "older", config, missing)
+    first = experiments.agreement(tmp_path / "lost", tmp_path / "older")["first_difference"]
+    assert first == {"row": 1, "env_steps": 0, "fields": {"eval_return_train": (59.037781, None)}}
+    assert experiments.main(["agree", str(tmp_path / "lost"), str(tmp_path / "older")]) == 1
+    assert "agree in no row" in capsys.readouterr().out
+
+    assert experiments.main(["agree", str(tmp_path / "lost"), str(tmp_path / "nosuch")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "not a c2rl run directory" in err
 
 
 def test_a_runs_rows_carry_each_phases_seconds(tmp_path):
