@@ -1713,17 +1713,28 @@ def in_use(path, pid: int) -> BadInput:
                     f"run directory at a time")
 
 
+def held_pid(lock_file, wait_s: float = 2.0) -> str:
+    """The PID written in a lock file another process holds. The holder takes the lock, then
+    writes its PID: an empty file is read again for up to wait_s -> '' if it stays empty."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        lock_file.seek(0)
+        pid = lock_file.read().strip()
+        if pid or time.monotonic() > deadline:
+            return pid
+        time.sleep(0.01)
+
+
 def lock_holder(path: Path) -> int | None:
-    """The PID holding a run directory's lock, or None when no process holds it (read-only: a
-    directory without a lock file is left without one)."""
+    """The PID holding a run directory's lock (0 where it never wrote one), or None when no process
+    holds it (read-only: a directory without a lock file is left without one)."""
     try:
         import fcntl
         with open(Path(path) / LOCK) as f:
             try:
                 fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                f.seek(0)
-                return int(f.read().strip() or 0)
+                return int(held_pid(f) or 0)
             fcntl.flock(f, fcntl.LOCK_UN)
     except (ImportError, OSError, ValueError):
         pass
@@ -1815,8 +1826,7 @@ class RunDir:
         try:
             fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            self.lock.seek(0)
-            pid = self.lock.read().strip() or "?"
+            pid = held_pid(self.lock) or "?"
             self.release()
             raise in_use(self.path, pid) from None
         self.lock.seek(0)

@@ -2148,6 +2148,27 @@ def test_resuming_a_run_still_starting_names_the_pid_that_holds_it(tmp_path, cap
     assert sorted(p.name for p in run.iterdir()) == [c2rl.LOCK]
 
 
+def test_a_lock_taken_before_its_pid_is_written_is_read_when_the_pid_comes(tmp_path, capsys):
+    """A process takes a run's lock, then writes its PID into it: a reader in between finds the
+    lock held and the file empty. It reads again until the PID is there (a moment later), so the
+    holder is named, never PID 0 or '?'."""
+    import fcntl
+    import threading
+    run = tmp_path / "run"
+    run.mkdir()
+    for check in (lambda: c2rl.lock_holder(run) == 4242,
+                  lambda: main_fails(["--resume", run], capsys, "in use by another c2rl process (PID 4242)")):
+        with open(run / c2rl.LOCK, "w") as holder:
+            fcntl.flock(holder, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held, its PID not yet written
+            later = threading.Timer(0.3, lambda: (holder.write("4242"), holder.flush()))
+            later.start()
+            try:
+                assert check()
+            finally:
+                later.join()
+    assert sorted(p.name for p in run.iterdir()) == [c2rl.LOCK]
+
+
 def test_run_a_full_disk_is_one_line_and_the_run_resumes_to_the_same_metrics(tmp_path, monkeypatch, capsys, uninterrupted):
     cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
     logdir = str(tmp_path / "run")
