@@ -841,19 +841,22 @@ def machine(run_dir: Path) -> str:
             f"{', '.join(once('precision'))}")
 
 
-def runs_table(run_dirs: list[Path]) -> str:
-    """One row per finished run: its score, best evaluation and score on the training videos, its
+def runs_table(run_dirs: list[Path], random: dict | None = None) -> str:
+    """One row per finished run: its score, best evaluation and score on the training videos, the
+    score of random actions on its own episodes (where `random` (random_curves) holds them), its
     wall time (the run's own compute time, summed over its starts: the largest wall_s logged) and
     machine."""
     groups = summary_groups(run_dirs)
     lines = ["| task | background | method | β | seed | env steps | score (last 3) | best | "
-             "score, training videos | wall time (min) | machine |", "|-|-|-|-|-|-|-|-|-|-|-|"]
+             "score, training videos | random actions, same episodes | wall time (min) | machine |",
+             "|-|-|-|-|-|-|-|-|-|-|-|-|"]
     for key in sorted(groups, key=str):
         for r in sorted(groups[key], key=lambda r: r["config"].get("seed", 0)):
             train = score(r["returns_train"])
+            chance = f"{score(random[r['dir']]):.1f}" if random and r["dir"] in random else "-"
             lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {'-' if key[3] is None else f'{key[3]:g}'} | "
                          f"{r['config'].get('seed', '-')} | {int(r['steps'][-1])} | {score(r['returns']):.1f} | "
-                         f"{r['returns'].max():.1f} | {f'{train:.1f}' if np.isfinite(train) else '-'} | "
+                         f"{r['returns'].max():.1f} | {f'{train:.1f}' if np.isfinite(train) else '-'} | {chance} | "
                          f"{r['wall_s'] / 60:.1f} | {machine(r['dir'])} |")
     return "\n".join(lines)
 
@@ -932,7 +935,7 @@ def summary_text(run_dirs: list[Path], horizons=(), random: dict | None = None) 
     A table with no row yet (no finished run, no pair of methods) is left out."""
     parts = (evidence_table(run_dirs, random) if random is not None else "", summary_table(run_dirs),
              comparison_table(run_dirs), aggregate_table(run_dirs),
-             horizon_table(run_dirs, horizons, random) if horizons else "", runs_table(run_dirs),
+             horizon_table(run_dirs, horizons, random) if horizons else "", runs_table(run_dirs, random),
              behaviour_table(run_dirs, horizons, random), versions_note(run_dirs))
     blocks = [b for part in parts for b in part.split("\n\n")]
     return "\n\n".join(b for b in blocks if b.strip() and not is_empty_table(b))

@@ -3021,7 +3021,7 @@ def test_summary_interval_of_the_mean_score_and_the_table_of_runs(tmp_path, caps
     row = [line for line in experiments.summary_table(dirs).splitlines() if "reacher_easy" in line][0]
     assert f"| 15.0 ± {np.std(scores):.1f} | [{low:.1f}, {high:.1f}] |" in row
     runs = experiments.runs_table(dirs).splitlines()
-    assert runs[2] == "| reacher_easy | standard | cvrl | - | 0 | 2000 | 10.0 | 10.0 | - | 1.0 | CPU A, CPU B; 1 thread; bf16 |"  # in the order of its starts
+    assert runs[2] == "| reacher_easy | standard | cvrl | - | 0 | 2000 | 10.0 | 10.0 | - | - | 1.0 | CPU A, CPU B; 1 thread; bf16 |"  # in the order of its starts
     assert runs[3].endswith("| 2.0 | CPU A; 1 thread; bf16 |")  # wall time in minutes, from the last row
     assert experiments.main(["summary", *map(str, dirs), "--out", str(tmp_path / "summary.md")]) == 0
     text = (tmp_path / "summary.md").read_text()
@@ -3200,6 +3200,9 @@ def test_evidence_table_beside_random_actions_and_the_published_anchors(tmp_path
     np.testing.assert_allclose(random[tmp_path / "walker_walk2"], [3.0, 4.0, 6.0])
     horizon = next(l for l in experiments.horizon_table(dirs, [100], random).splitlines() if l.startswith("| walker_walk"))
     assert horizon.endswith(f"| 2.5 ± {np.std([1.5, 2.5, 3.5]):.1f} |")  # random actions up to 100: (1+2)/2 + seed
+    per_run = [l for l in experiments.runs_table(dirs, random).splitlines() if l.startswith("| walker_walk")]
+    assert [l.split("|")[10].strip() for l in per_run] == [f"{(1 + 2 + 4) / 3 + s:.1f}" for s in (0, 1, 2)]  # each seed's own
+    assert experiments.runs_table(dirs, random) in experiments.summary_text(dirs, [], random)
     lines = experiments.evidence_table(dirs, random).splitlines()
     walker = [c.strip() for c in next(l for l in lines if l.startswith("| walker_walk")).strip("|").split("|")]
     scores = [1.0, 11.0, 21.0]  # seeds 0, 1, 2: the mean of 10·seed + 0, 1, 2
