@@ -841,6 +841,12 @@ def machine(run_dir: Path) -> str:
             f"{', '.join(once('precision'))}")
 
 
+def random_score(random: dict | None, run: dict) -> float:
+    """The score of random actions on `run`'s own evaluation episodes (`random`: random_curves);
+    nan where they were not played."""
+    return score(random[run["dir"]]) if random and run["dir"] in random else float("nan")
+
+
 def runs_table(run_dirs: list[Path], random: dict | None = None) -> str:
     """One row per finished run: its score, best evaluation and score on the training videos, the
     score of random actions on its own episodes (where `random` (random_curves) holds them), its
@@ -853,10 +859,11 @@ def runs_table(run_dirs: list[Path], random: dict | None = None) -> str:
     for key in sorted(groups, key=str):
         for r in sorted(groups[key], key=lambda r: r["config"].get("seed", 0)):
             train = score(r["returns_train"])
-            chance = f"{score(random[r['dir']]):.1f}" if random and r["dir"] in random else "-"
+            chance = random_score(random, r)
             lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {'-' if key[3] is None else f'{key[3]:g}'} | "
                          f"{r['config'].get('seed', '-')} | {int(r['steps'][-1])} | {score(r['returns']):.1f} | "
-                         f"{r['returns'].max():.1f} | {f'{train:.1f}' if np.isfinite(train) else '-'} | {chance} | "
+                         f"{r['returns'].max():.1f} | {f'{train:.1f}' if np.isfinite(train) else '-'} | "
+                         f"{f'{chance:.1f}' if np.isfinite(chance) else '-'} | "
                          f"{r['wall_s'] / 60:.1f} | {machine(r['dir'])} |")
     return "\n".join(lines)
 
@@ -989,7 +996,7 @@ def evidence_table(run_dirs: list[Path], random: dict | None = None) -> str:
         runs = sorted(groups[key], key=lambda r: r["config"].get("seed", 0))
         scores = [score(r["returns"]) for r in runs]
         ci = "[{:.1f}, {:.1f}]".format(*mean_ci(scores)) if len(scores) > 1 else "-"
-        chance = [score(random[r["dir"]]) for r in runs if random and r["dir"] in random]
+        chance = [x for x in (random_score(random, r) for r in runs) if np.isfinite(x)]
         (dreamer, dreamer_std), curl = ANCHORS_100K.get(key[0], ((None, None), None))
         anchors = (f"{dreamer} ± {dreamer_std} | {curl}" if key[1] == "standard" and dreamer is not None else "- | -")
         name = key[2] + ("" if key[3] is None else f" β={key[3]:g}")
