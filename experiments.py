@@ -1144,12 +1144,19 @@ def iqm(x, axis=None):
 def stratified_bootstrap(by_task: list, statistic, level: float = 0.95, resamples: int = 10000, seed: int = 0):
     """The percentile interval (low, high) of statistic(all runs, axis) when each task's seeds are
     resampled with replacement within that task (scipy's bootstrap over one sample per task); a
-    task of one seed contributes its one run to every resample. A statistic of several values
+    task of one seed contributes its one run to every resample (scipy resamples only samples of
+    two or more, so those runs join each resample as constants). A statistic of several values
     (the profile's) puts them first and gets an interval for each."""
     import warnings
     from scipy import stats
-    stat = lambda *xs, axis=-1: statistic(np.concatenate(xs, axis=axis), axis=axis)
-    samples = [np.asarray(x, float) for x in by_task]
+    tasks = [np.asarray(x, float).ravel() for x in by_task]
+    samples = [x for x in tasks if len(x) > 1]
+    fixed = np.concatenate([x for x in tasks if len(x) == 1] + [np.empty(0)])
+    if not samples:  # every task one seed: every resample is the runs themselves
+        point = statistic(fixed, axis=-1)
+        return point, point
+    stat = lambda *xs, axis=-1: statistic(np.concatenate(
+        [*xs, np.broadcast_to(fixed, xs[0].shape[:-1] + fixed.shape)], axis=-1), axis=-1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", stats.DegenerateDataWarning)  # all seeds of every task equal: the point
         r = stats.bootstrap(samples, stat, n_resamples=resamples, confidence_level=level, method="percentile",

@@ -3241,6 +3241,12 @@ def test_iqm_and_its_stratified_bootstrap_interval(tmp_path):
     for i in (3, 5):  # ... the same as each point's own
         one = experiments.stratified_bootstrap(spread, lambda v, axis: (v > taus[i]).mean(axis=axis), resamples=500)
         assert (low[i], high[i]) == pytest.approx(one)
+    one_seed = [np.array([v]) for v in (0.1, 0.4, 0.9)]  # each task one seed so far: nothing to resample
+    point = experiments.iqm(np.concatenate(one_seed))
+    assert experiments.stratified_bootstrap(one_seed, experiments.iqm, resamples=200) == pytest.approx((point, point))
+    mean_low, mean_high = experiments.stratified_bootstrap(spread, np.mean, resamples=2000)
+    low, high = experiments.stratified_bootstrap([np.array([0.5]), *spread], np.mean, resamples=2000)
+    assert (low, high) == pytest.approx(((0.5 + 18 * mean_low) / 19, (0.5 + 18 * mean_high) / 19))  # in every resample
     for t, task in enumerate(("cartpole_swingup", "reacher_easy", "walker_walk")):
         for seed in (0, 1):
             write_run(tmp_path / f"{task}{seed}", {"task": task, "method": "c2rl", "beta": 1.5, "seed": seed, "steps": 200},
@@ -3253,6 +3259,9 @@ def test_iqm_and_its_stratified_bootstrap_interval(tmp_path):
     assert experiments.iqm(all_runs) == pytest.approx((0.15 + 0.4 + 0.45 + 0.9) / 4)  # not the mean, 0.492
     assert row.startswith("| standard | c2rl β=1.5 | 3 | 6 | 0.475 | [") and "| 0.492 | [" in row
     assert experiments.aggregate_table(dirs[:2]) == ""  # one task: nothing to aggregate
+    first_seeds = [d for d in dirs if d.name.endswith("0")]  # one seed of each task, as a sweep with --seed-first has early
+    assert experiments.aggregate_table(first_seeds).splitlines()[2].startswith("| standard | c2rl β=1.5 | 3 | 3 | 0.467 | [0.467, 0.467] |")  # 3 runs: none cut
+    assert experiments.main(["summary", *map(str, first_seeds), "--profile", str(tmp_path / "p1.png")]) == 0
     assert experiments.main(["summary", *map(str, dirs), "--profile", str(tmp_path / "p.png")]) == 0
     assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
     (tmp_path / "walker_walk1" / "config.json").write_text(json.dumps(
