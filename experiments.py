@@ -142,10 +142,11 @@ def save_figure(fig, out: Path):
 
 
 def run_groups(run_dirs: list[str], names: list[str] | None = None, metrics=("eval_return",)) -> dict:
-    """{(task, curve name): [runs]}: one curve per task and method/β, or per name when `names`
-    gives one per run directory (runs that share a name are seeds of one curve); a run joins when
-    it has a row of one of `metrics`, and runs that did not reach their --steps are a curve of their
-    own, named "... unfinished"."""
+    """{(task, curve name): [runs]}: one curve per task and method/β, where runs that did not reach
+    their --steps are a curve of their own, named "... unfinished"; or one per name when `names`
+    gives one per run directory: runs that share a name are seeds of one curve, finished or not
+    (mean_std_curve draws it to the last step all of them reach). A run joins when it has a row of
+    one of `metrics`."""
     if names is not None and len(names) != len(run_dirs):
         raise ValueError(f"--names gives {len(names)} names for {len(run_dirs)} run directories")
     groups = defaultdict(list)
@@ -153,8 +154,12 @@ def run_groups(run_dirs: list[str], names: list[str] | None = None, metrics=("ev
         run = read_run(Path(d), metrics)
         if any(len(run["curves"][m][0]) for m in metrics):
             key = group_key(run["config"])
-            name = label(key)[len(key[0]) + 1:] if names is None else names[i]
-            groups[(key[0], name if run["finished"] else f"{name} unfinished")].append(run)
+            if names is None:
+                name = label(key)[len(key[0]) + 1:]
+                name = name if run["finished"] else f"{name} unfinished"
+            else:
+                name = names[i]
+            groups[(key[0], name)].append(run)
     if not groups:
         raise ValueError(f"no rows of {', '.join(metrics)} in the given run directories")
     return dict(groups)
@@ -1240,7 +1245,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="curves.png", help="PNG to write")
     p.add_argument("--title", default="", help="figure title")
     p.add_argument("--names", nargs="+", default=None,
-                   help="a curve name per run directory (equal names: seeds of one curve)")
+                   help="a curve name per run directory (equal names: seeds of one curve, finished or not)")
     p.add_argument("--metric", nargs="+", default=["eval_return"], metavar="NAME",
                    help="logged columns to draw, a line style each (e.g. actor_abs_mode actor_std; "
                         "eval_return eval_return_train)")

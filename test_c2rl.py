@@ -2580,6 +2580,19 @@ def test_summary_and_curves_leave_out_unfinished_runs_and_say_so(tmp_path):
                                                                       ("reacher_easy", "c2rl β=1.5 unfinished")]
 
 
+def test_curves_named_by_hand_pool_their_seeds_finished_or_not_to_where_all_reach(tmp_path):
+    """--names is the reader's own grouping: runs that share a name are seeds of one curve even when
+    one has not finished (a lost run's record beside finished seeds), drawn to the last step all have."""
+    for seed, last in ((0, 2000), (1, 2000), (2, 600)):
+        write_run(tmp_path / f"s{seed}", {"task": "reacher_easy", "method": "c2rl", "beta": 1.5, "seed": seed, "steps": 2000},
+                  [{"env_steps": s, "eval_return": float(seed)} for s in range(0, last + 1, 200)])
+    dirs = [str(d) for d in sorted(tmp_path.iterdir())]
+    groups = experiments.run_groups(dirs, names=["C2RL"] * 3)
+    assert list(groups) == [("reacher_easy", "C2RL")] and len(groups[("reacher_easy", "C2RL")]) == 3
+    steps, mean, _ = experiments.mean_std_curve(groups[("reacher_easy", "C2RL")])
+    assert steps[-1] == 600 and np.allclose(mean, 1.0)
+
+
 def test_sweep_with_a_bad_seed_exits_2_and_writes_nothing(tmp_path, capsys):
     assert experiments.main(["sweep", "--tasks", "reacher_easy", "--seeds", "0", "-1",
                              "--logdir", str(tmp_path / "root"), "--preset", "tiny"]) == 2
