@@ -1360,7 +1360,8 @@ def train(cfg: Config, where: RunDirFlags | None = None, quiet: bool = False,
                 if updates:
                     book.trained(train_phase(run, cfg, updates), updates)
             book.checkpoint()
-        book.evaluated(evaluate(run, cfg))
+        run.eval_intervals.due(counters["env_steps"])  # the last evaluation, where due, is the
+        book.evaluated(evaluate(run, cfg))             # schedule's: a longer --steps repeats none
         book.finished()
     return book.summary()
 

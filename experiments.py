@@ -581,20 +581,29 @@ def grid(tasks, methods, betas, seeds, seed_first: bool = False) -> list[dict]:
     return sorted(specs, key=lambda spec: seeds.index(spec["seed"])) if seed_first else specs
 
 
-def run_status(run_dir: Path) -> str:
+def run_status(run_dir: Path, steps: int | None = None) -> str:
     """'running' (another process holds its lock), 'finished', 'interrupted' (a checkpoint to
-    resume) or 'new'."""
+    resume) or 'new'. A run that finished short of `steps` env steps (a sweep given a larger
+    --steps) is 'interrupted': --resume carries it on from its last checkpoint."""
     if Path(run_dir).is_dir() and c2rl.lock_holder(run_dir) is not None:
         return "running"
     try:
-        return "finished" if c2rl.load_checkpoint(run_dir)["counters"]["finished"] else "interrupted"
+        counters = c2rl.load_checkpoint(run_dir)["counters"]
     except ValueError:
         return "new"
+    short = steps is not None and counters.get("env_steps", 0) < steps
+    return "finished" if counters["finished"] and not short else "interrupted"
+
+
+def asked_steps(passthrough: list[str]) -> int | None:
+    """The --steps a sweep passes to its runs, or None where it passes none."""
+    parsed, _ = c2rl.build_parser().parse_known_args(passthrough)
+    return vars(parsed).get("steps")
 
 
 def command(spec: dict, root: Path, passthrough: list[str]) -> tuple[list[str], str]:
     run_dir = root / spec["name"]
-    status = run_status(run_dir)
+    status = run_status(run_dir, asked_steps(passthrough))
     where = ["--resume", str(run_dir)] if status == "interrupted" else ["--logdir", str(run_dir)]
     return [sys.executable, str(HERE / "c2rl.py"), *spec["args"], *passthrough, *where], status
 

@@ -3050,7 +3050,7 @@ def test_a_sweep_names_each_run_once_and_a_run_taken_by_another_process_is_not_a
     run = tmp_path / spec["name"]
     run.mkdir()
     held = open(run / ".lock", "a+")  # another process's run: it took the lock first
-    monkeypatch.setattr(experiments, "run_status", lambda d: "new")  # free when this launch looked ...
+    monkeypatch.setattr(experiments, "run_status", lambda d, steps=None: "new")  # free when this launch looked ...
 
     def refused(cmd, log, children=None):  # ... taken before this launch's c2rl.py started: it is refused
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -3338,6 +3338,19 @@ def test_sweep_of_two_tiny_runs_locally_then_skips_them(tmp_path, monkeypatch):
     r = experiments.sweep(["cartpole_swingup"], ["c2rl", "cvrl"], [1.5], [0], tmp_path, ["--preset", "tiny"], quiet=True)
     assert r["ran"] == [] and sorted(r["skipped"]) == sorted(names)
     assert "| cartpole_swingup | standard | 100 | cvrl | 1 |" in (tmp_path / "summary.md").read_text()
+
+
+def test_a_sweep_given_more_steps_carries_its_finished_runs_on_to_the_rows_of_one_straight_run(tmp_path, uninterrupted):
+    flags = ["--preset", "tiny", *INTERRUPT_FLAGS]  # the uninterrupted run's 600 env steps ...
+    short = [*flags[:flags.index("--steps")], "--steps", "400", *flags[flags.index("--steps") + 2:]]
+    r = experiments.sweep(["reacher_easy"], ["c2rl"], [1.5], [0], tmp_path, short, quiet=True)  # ... in two passes
+    run = tmp_path / r["ran"][0]
+    assert r["failed"] == [] and experiments.run_status(run) == "finished"
+    assert experiments.run_status(run, steps=600) == "interrupted" and experiments.run_status(run, steps=400) == "finished"
+    r = experiments.sweep(["reacher_easy"], ["c2rl"], [1.5], [0], tmp_path, flags, quiet=True)
+    assert r["ran"] == [run.name] and r["failed"] == []
+    assert c2rl.load_checkpoint(run)["counters"]["env_steps"] == 600 and rows_without_wall(run) == uninterrupted
+    assert experiments.sweep(["reacher_easy"], ["c2rl"], [1.5], [0], tmp_path, flags, quiet=True)["ran"] == []
 
 
 def test_sweep_through_a_real_local_ray_instance(tmp_path):
