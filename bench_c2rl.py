@@ -26,6 +26,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 import c2rl
+import rundir
 
 
 def median_time(fn, repeats: int, device) -> float:
@@ -159,11 +160,11 @@ def main():
     except ValueError as e:
         p.error(str(e))
     c2rl.keep_freed_memory()
-    threads = args.threads or c2rl.cpu_cores()
+    threads = args.threads or rundir.cpu_cores()
     torch.set_num_threads(threads)
     torch.manual_seed(0)
 
-    busy = c2rl.busy_cores()
+    busy = rundir.busy_cores()
     if busy is not None and busy >= 0.5:  # a shared machine reads like a slow one: say which it is
         print(f"warning: {busy:.1f} of {os.cpu_count()} cores busy with other processes at the start: "
               f"the figures below measure a shared machine, not this one idle", file=sys.stderr, flush=True)
@@ -173,7 +174,7 @@ def main():
             p.error(f"--profile must be paper|cpu:fp32|bf16, not {args.profile!r}")
         print(profile_update(preset, precision, device, args.warmup))
         return
-    r = {"machine": f"{c2rl.cpu_identity()['cpu']}, {threads} CPU threads"
+    r = {"machine": f"{rundir.cpu_identity()['cpu']}, {threads} CPU threads"
                     + (f", {torch.cuda.get_device_name()}" if device.type == "cuda" else ""),
          "device": str(device), "busy_cores_at_start": busy}
     auto, why = c2rl.resolve_precision("auto", device)

@@ -51,6 +51,7 @@ import numpy as np
 import torch
 
 import c2rl
+import rundir
 
 HERE = Path(__file__).resolve().parent
 
@@ -130,7 +131,7 @@ def check_out(out, flag: str = "--out") -> Path:
     if path.is_dir():
         raise ValueError(f"{flag} {out} is a directory, not a file; give a file name")
     try:
-        c2rl.prove_writable(parent)
+        rundir.prove_writable(parent)
     except OSError as e:
         raise ValueError(f"{flag} {out} cannot be written ({e.strerror or type(e).__name__})") from None
     return path
@@ -138,7 +139,7 @@ def check_out(out, flag: str = "--out") -> Path:
 
 def save_figure(fig, out: Path):
     """The PNG through a temp file: an existing figure is the old one or the new one, never half."""
-    c2rl.atomic_write(Path(out), lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    rundir.atomic_write(Path(out), lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
 
 
 def run_groups(run_dirs: list[str], names: list[str] | None = None, metrics=("eval_return",)) -> dict:
@@ -219,9 +220,9 @@ def settled_rows(run_dir: Path) -> bytes:
     """The rows of a run's metrics.jsonl that its latest checkpoint covers: the ones a resume keeps.
     Rows written after that checkpoint are provisional: a stop sets them aside and the resumed run
     writes them again (the same learning, its own timings). ValueError with one line when the run
-    has no checkpoint, or its rows there are not the ones the checkpoint wrote (c2rl.covered_rows)."""
+    has no checkpoint, or its rows there are not the ones the checkpoint wrote (rundir.covered_rows)."""
     counters = c2rl.load_checkpoint(run_dir, prefix="")["counters"]  # before the rows: they only grow
-    data, why = c2rl.covered_rows((Path(run_dir) / "metrics.jsonl").read_bytes(), counters)
+    data, why = rundir.covered_rows((Path(run_dir) / "metrics.jsonl").read_bytes(), counters)
     if why:
         raise ValueError(f"{run_dir}: metrics.jsonl is not what its checkpoint covers ({why}; edited "
                          f"by hand, or the checkpoint is another run's)")
@@ -255,16 +256,16 @@ def publish(run_dirs: list[Path], root: Path) -> list[dict]:
         raise ValueError(f"--to {root} is a file, not a directory")
     try:
         Path(root).mkdir(parents=True, exist_ok=True)
-        c2rl.prove_writable(Path(root))
+        rundir.prove_writable(Path(root))
     except OSError as e:
         raise ValueError(f"--to {root} cannot be written ({e.strerror or type(e).__name__})") from None
     done = []
     for d, out, data in plans:
         out.mkdir(exist_ok=True)
         for name in (n for n in RECORD if (d / n).exists()):
-            c2rl.atomic_write(out / name, lambda tmp, src=d / name: tmp.write_bytes(src.read_bytes()))
-        c2rl.atomic_write(out / "metrics.jsonl", lambda tmp, data=data: tmp.write_bytes(data))
-        last = json.loads(c2rl.rows_and_last(data)[1])["env_steps"]
+            rundir.atomic_write(out / name, lambda tmp, src=d / name: tmp.write_bytes(src.read_bytes()))
+        rundir.atomic_write(out / "metrics.jsonl", lambda tmp, data=data: tmp.write_bytes(data))
+        last = json.loads(rundir.rows_and_last(data)[1])["env_steps"]
         done.append({"dir": out, "rows": data.count(b"\n"), "env_steps": last})
     return done
 
@@ -459,7 +460,7 @@ def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, see
     if out is not None:
         check_out(out)
     agent, cfg, ckpt = load_agent(run_dir)
-    files = c2rl.episode_files(Path(run_dir) / "episodes")[-max_episodes:]
+    files = rundir.episode_files(Path(run_dir) / "episodes")[-max_episodes:]
     if len(files) < 2:
         raise ValueError(f"{run_dir}: analyze needs at least two stored episodes")
     episodes = []
@@ -585,7 +586,7 @@ def run_status(run_dir: Path, steps: int | None = None) -> str:
     """'running' (another process holds its lock), 'finished', 'interrupted' (a checkpoint to
     resume) or 'new'. A run that finished short of `steps` env steps (a sweep given a larger
     --steps) is 'interrupted': --resume carries it on from its last checkpoint."""
-    if Path(run_dir).is_dir() and c2rl.lock_holder(run_dir) is not None:
+    if Path(run_dir).is_dir() and rundir.lock_holder(run_dir) is not None:
         return "running"
     try:
         counters = c2rl.load_checkpoint(run_dir)["counters"]
@@ -715,7 +716,7 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
     check_grid(tasks, methods, betas, seeds, passthrough)
     check_root(root)
     if "--threads" not in passthrough:  # share the cores between concurrent runs
-        passthrough = [*passthrough, "--threads", str(max(1, c2rl.cpu_cores() // max(1, parallel)))]
+        passthrough = [*passthrough, "--threads", str(max(1, rundir.cpu_cores() // max(1, parallel)))]
     jobs, skipped = [], []
     for spec in grid(tasks, methods, betas, seeds, seed_first):
         cmd, status = command(spec, root, passthrough)
@@ -761,7 +762,7 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
     longest = max((read_run(d)["config"].get("steps", 0) for d in dirs), default=0)
     horizons = range(HORIZON, longest + 1, HORIZON) if longest > HORIZON else ()
     table = summary_text(dirs, horizons)
-    c2rl.atomic_write(root / "summary.md", lambda tmp: tmp.write_text(table + "\n"))
+    rundir.atomic_write(root / "summary.md", lambda tmp: tmp.write_text(table + "\n"))
     say(table)
     if dirs:
         shown = ("eval_return", "eval_return_train") if "--eval-train-videos" in passthrough else ("eval_return",)
@@ -924,11 +925,11 @@ def costs_table(run_dirs: list[Path], per: int = 5000) -> str:
     return "\n".join(lines)
 
 
-RECORDED_VERSIONS = ("python", "torch", *c2rl.PHYSICS_PACKAGES)
+RECORDED_VERSIONS = ("python", "torch", *rundir.PHYSICS_PACKAGES)
 
 
 def versions_note(run_dirs: list[Path]) -> str:
-    """One line per recorded version (run.json: Python, torch, c2rl.PHYSICS_PACKAGES) that differs
+    """One line per recorded version (run.json: Python, torch, rundir.PHYSICS_PACKAGES) that differs
     between the starts of the runs tabulated, naming the runs of each value; "" when none differs
     (a start that did not record a version is left out of that version's comparison)."""
     seen = {name: defaultdict(list) for name in RECORDED_VERSIONS}
@@ -1337,7 +1338,7 @@ def main(argv=None) -> int:
             text = summary_text(dirs, args.horizons, random_curves(dirs) if args.random else None)
             print(text)
             if out is not None:
-                c2rl.atomic_write(out, lambda tmp: tmp.write_text(text + "\n"))
+                rundir.atomic_write(out, lambda tmp: tmp.write_text(text + "\n"))
                 print(f"wrote {out}")
             if profile is not None:
                 print(f"wrote {profile_figure(dirs, profile)}")

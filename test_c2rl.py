@@ -32,6 +32,7 @@ import bench_c2rl
 import c2rl
 import experiments
 import natural_bg
+import rundir
 
 # The tests send this process SIGINT: Python's own handler, even where the suite was started with
 # SIGINT ignored (a shell's background job).
@@ -839,7 +840,7 @@ def test_diagnostics_against_hand_computed_values_on_inputs_that_tell_them_apart
     log_pi = (-0.5 * noise.numpy() ** 2 - np.log(std.numpy()) - 0.5 * np.log(2 * np.pi)
               - np.log(1 - np.tanh(u) ** 2)).sum(-1)
     assert d["actor_entropy"].item() == pytest.approx(-log_pi.mean(), rel=1e-9)
-    stats = c2rl.action_stats(action.numpy().astype(np.float32))
+    stats = rundir.action_stats(action.numpy().astype(np.float32))
     assert stats["action_saturated"] == 0.5
     assert stats["action_mean"] == pytest.approx((0.95 - 0.995 + 0.99 + 1.0) / 4, abs=1e-7)
 
@@ -851,15 +852,15 @@ def test_provenance_says_whether_a_tracked_file_has_local_changes(tmp_path, monk
     git("init", "-q")
     git("add", "c2rl.py")
     git("commit", "-qm", "c2rl")
-    monkeypatch.setattr(c2rl, "__file__", str(tmp_path / "c2rl.py"))
-    clean = c2rl.provenance(torch.device("cpu"), "fp32")
+    monkeypatch.setattr(rundir, "__file__", str(tmp_path / "rundir.py"))
+    clean = rundir.provenance(torch.device("cpu"), "fp32")
     head = subprocess.run(["git", "-C", str(tmp_path), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     assert clean["commit"] == head and clean["local_changes"] is False
     (tmp_path / "notes.txt").write_text("untracked")  # an untracked file is not a change to the code
-    assert c2rl.provenance(torch.device("cpu"), "fp32")["local_changes"] is False
+    assert rundir.provenance(torch.device("cpu"), "fp32")["local_changes"] is False
     with open(tmp_path / "c2rl.py", "a") as f:
         f.write("# edited\n")
-    assert c2rl.provenance(torch.device("cpu"), "fp32")["local_changes"] is True
+    assert rundir.provenance(torch.device("cpu"), "fp32")["local_changes"] is True
     for name, dist in (("mujoco", "mujoco"), ("dm_control", "dm-control"), ("numpy", "numpy")):
         assert clean[name] == importlib.metadata.version(dist)
 
@@ -868,10 +869,10 @@ def test_cpu_identity_names_family_and_model_which_a_model_name_alone_does_not()
     # two VMs both read "AMD EPYC" (Zen 1: family 23, Zen 3: family 25) at a 2.5x different update speed
     text = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
             "model name\t: AMD EPYC\nflags\t\t: fpu avx2 fma\n\nprocessor\t: 1\ncpu family\t: 25\n")
-    cpu = c2rl.cpu_identity(text)
+    cpu = rundir.cpu_identity(text)
     assert cpu["cpu"] == "AMD EPYC (family 25, model 1)"
     assert cpu["cpu_flags"] == {"amx_bf16": False, "avx512_bf16": False, "avx512f": False, "avx2": True}
-    arm = c2rl.cpu_identity("processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd\n")
+    arm = rundir.cpu_identity("processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd\n")
     assert arm["cpu"] == (platform.processor() or platform.machine())  # no x86 fields: what platform says
     assert not any(arm["cpu_flags"].values())
 
@@ -1370,21 +1371,21 @@ def test_busy_cores_sees_another_process_and_the_run_warns_when_its_threads_exce
     spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
         time.sleep(0.5)
-        assert c2rl.busy_cores() >= 0.7  # one core spinning in another process
+        assert rundir.busy_cores() >= 0.7  # one core spinning in another process
     finally:
         spinner.kill()
         spinner.wait()
-    monkeypatch.setattr(c2rl, "cpu_cores", lambda: 2)
-    monkeypatch.setattr(c2rl, "busy_cores", lambda: 1.2)
-    assert c2rl.threads_warning(1) == ""  # one thread on the one idle core
-    assert c2rl.threads_warning(2).startswith("warning: 2 torch threads but only 1 of 2 cores idle (1.2 busy")
-    monkeypatch.setattr(c2rl, "busy_cores", lambda: 0.2)
-    assert c2rl.threads_warning(2) == ""
+    monkeypatch.setattr(rundir, "cpu_cores", lambda: 2)
+    monkeypatch.setattr(rundir, "busy_cores", lambda: 1.2)
+    assert rundir.threads_warning(1) == ""  # one thread on the one idle core
+    assert rundir.threads_warning(2).startswith("warning: 2 torch threads but only 1 of 2 cores idle (1.2 busy")
+    monkeypatch.setattr(rundir, "busy_cores", lambda: 0.2)
+    assert rundir.threads_warning(2) == ""
 
 
 def test_the_first_line_carries_the_threads_warning(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(c2rl, "cpu_cores", lambda: 2)
-    monkeypatch.setattr(c2rl, "busy_cores", lambda: 1.6)
+    monkeypatch.setattr(rundir, "cpu_cores", lambda: 2)
+    monkeypatch.setattr(rundir, "busy_cores", lambda: 1.6)
     assert c2rl.main(["--preset", "tiny", "--steps", "100", "--threads", "2", "--logdir", str(tmp_path / "run")]) == 0
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("c2rl: task reacher_easy") and first.endswith(
@@ -1392,9 +1393,9 @@ def test_the_first_line_carries_the_threads_warning(tmp_path, capsys, monkeypatc
 
 
 def test_action_stats_of_an_episode_name_a_constant_edge_action():
-    stuck = c2rl.action_stats(np.ones((50, 1), np.float32))
+    stuck = rundir.action_stats(np.ones((50, 1), np.float32))
     assert stuck == {"action_mean": 1.0, "action_std": 0.0, "action_saturated": 1.0}
-    mixed = c2rl.action_stats(np.array([[-1.0, 0.5], [0.995, -0.25]], np.float32))
+    mixed = rundir.action_stats(np.array([[-1.0, 0.5], [0.995, -0.25]], np.float32))
     assert mixed["action_mean"] == pytest.approx(0.06125)
     assert mixed["action_std"] == pytest.approx(np.std([-1.0, 0.5, 0.995, -0.25]))
     assert mixed["action_saturated"] == 0.5
@@ -1517,12 +1518,12 @@ def test_a_second_ctrl_c_while_the_run_stops_lets_the_stop_finish(tmp_path, monk
     cfg = tiny_cfg(tmp_path, **INTERRUPT_RUN)
     logdir = str(tmp_path / "run")
     sigint_on_call(monkeypatch, "train_batch", 2 * INTERRUPT_RUN["train_steps"] + 7)
-    real_close = c2rl.Logger.close
+    real_close = rundir.Logger.close
 
     def close_after_a_second_ctrl_c(self):  # the second Ctrl-C lands while the logs close
         os.kill(os.getpid(), signal.SIGINT)
         real_close(self)
-    monkeypatch.setattr(c2rl.Logger, "close", close_after_a_second_ctrl_c)
+    monkeypatch.setattr(rundir.Logger, "close", close_after_a_second_ctrl_c)
     main_fails(["--preset", "tiny", "--logdir", logdir, *INTERRUPT_FLAGS], capsys, f"--resume {logdir}", code=130)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # pytest's handler is back
     assert 0 < c2rl.load_checkpoint(Path(logdir))["counters"]["env_steps"] < 600  # resumable
@@ -1573,7 +1574,7 @@ def rows_without_wall(logdir):
 
 def dir_snapshot(d: Path) -> dict:
     """Every file's bytes but the lock's, which names the last process that opened the run."""
-    return {p: p.read_bytes() for p in sorted(Path(d).rglob("*")) if p.is_file() and p.name != c2rl.LOCK}
+    return {p: p.read_bytes() for p in sorted(Path(d).rglob("*")) if p.is_file() and p.name != rundir.LOCK}
 
 
 def test_run_directory_holds_config_metrics_episodes_checkpoint_and_videos(tmp_path):
@@ -1582,7 +1583,7 @@ def test_run_directory_holds_config_metrics_episodes_checkpoint_and_videos(tmp_p
     train(cfg, logdir)
     d = Path(logdir)
     assert json.loads((d / "config.json").read_text())["beta"] == cfg.beta
-    episodes = c2rl.episode_files(d / "episodes")
+    episodes = rundir.episode_files(d / "episodes")
     assert [i for i, _ in episodes] == list(range(len(episodes))) and episodes
     with np.load(episodes[0][1]) as ep:
         assert ep["obs"].dtype == np.uint8 and ep["obs"].shape[1:] == (64, 64, 3)
@@ -1616,8 +1617,8 @@ def test_run_json_records_the_code_the_machine_and_every_start_of_the_run(tmp_pa
 
 def test_provenance_outside_a_git_checkout_says_so(monkeypatch):
     real = subprocess.run
-    monkeypatch.setattr(c2rl.subprocess, "run", lambda cmd, **kw: real(["false"], **kw))
-    info = c2rl.provenance(torch.device("cpu"), "fp32")
+    monkeypatch.setattr(rundir.subprocess, "run", lambda cmd, **kw: real(["false"], **kw))
+    info = rundir.provenance(torch.device("cpu"), "fp32")
     assert info["commit"] is None and info["local_changes"] is None and info["precision"] == "fp32"
 
 
@@ -1639,7 +1640,7 @@ def test_run_killed_with_sigkill_resumes_to_the_same_metrics_as_an_uninterrupted
     rows = rows_without_wall(run)
     assert rows == uninterrupted  # nothing duplicated, nothing missing, the same numbers as in this process
     assert max(r["env_steps"] for r in rows) == 600
-    for _, path in c2rl.episode_files(run / "episodes"):
+    for _, path in rundir.episode_files(run / "episodes"):
         with np.load(path) as ep:
             assert ep["obs"].shape[0] == ep["reward"].shape[0]
 
@@ -1763,7 +1764,7 @@ def test_run_sigint_resumes_to_the_same_metrics_as_an_uninterrupted_run(where, t
         request.getfixturevalue("interrupted_run")
     else:  # during the final evaluation, after the last checkpoint (at 600; 50 acting steps an evaluation)
         sigint_on_call(monkeypatch, "step_draws", 3 * 50 + 7)
-        with pytest.raises(c2rl.Interrupted):
+        with pytest.raises(rundir.Interrupted):
             train(cfg, logdir)
         monkeypatch.undo()
     wall_before = max(r.get("wall_s", 0) for r in read_metrics(logdir))
@@ -1784,18 +1785,18 @@ def test_run_a_signal_whose_interrupt_a_finalizer_swallowed_stops_the_run_at_its
     class SignalWhenCollected:
         def __del__(self):
             signal.raise_signal(signal.SIGTERM)
-    real, calls = c2rl.save_episode, []
+    real, calls = rundir.save_episode, []
 
     def save_episode(*a, **k):
         real(*a, **k)
         calls.append(a[1])
         if len(calls) == 3:  # the third episode (env steps 200-300) is saved, then the signal
             SignalWhenCollected()
-    monkeypatch.setattr(c2rl, "save_episode", save_episode)
+    monkeypatch.setattr(rundir, "save_episode", save_episode)
     dropped = []  # what CPython would print as "Exception ignored in ... Traceback"
     monkeypatch.setattr(sys, "unraisablehook", dropped.append)
     cfg, logdir = tiny_cfg(tmp_path, **INTERRUPT_RUN), tmp_path / "run"
-    with c2rl.interruptible(), pytest.raises(c2rl.Interrupted, match="SIGTERM at env step 300"):
+    with rundir.interruptible(), pytest.raises(rundir.Interrupted, match="SIGTERM at env step 300"):
         train(cfg, logdir)
     assert dropped == [] and sys.unraisablehook == dropped.append
     assert c2rl.load_checkpoint(logdir)["counters"]["env_steps"] == 200  # none written after it
@@ -1809,7 +1810,7 @@ def interrupted_once(tmp_path_factory):
     d = tmp_path_factory.mktemp("interrupted") / "run"
     with pytest.MonkeyPatch.context() as mp:
         sigint_on_call(mp, "train_batch", 5 * INTERRUPT_RUN["train_steps"] + 7)  # in the last phase's
-        with pytest.raises(c2rl.Interrupted):
+        with pytest.raises(rundir.Interrupted):
             train(tiny_cfg(d.parent, **INTERRUPT_RUN), d)
     assert d.joinpath("metrics.jsonl").stat().st_size > c2rl.load_checkpoint(d)["counters"]["metrics_bytes"]
     return d
@@ -1852,18 +1853,18 @@ def test_a_resume_sets_aside_exactly_what_was_written_after_the_checkpoint(where
     if where == "training phase":
         request.getfixturevalue("interrupted_run")
     elif where == "episode boundary":  # the last (6th) episode's file is written, its row and checkpoint are not
-        real, saved = c2rl.save_episode, []
+        real, saved = rundir.save_episode, []
 
         def save_then_stop(directory, index, episode):
             real(directory, index, episode)
             saved.append(index)
             if len(saved) == 6:
                 os.kill(os.getpid(), signal.SIGINT)
-        monkeypatch.setattr(c2rl, "save_episode", save_then_stop)
+        monkeypatch.setattr(rundir, "save_episode", save_then_stop)
     elif where == "evaluation":  # mid-way through the third evaluation (50 acting steps each)
         sigint_on_call(monkeypatch, "step_draws", 2 * 50 + 7)
     if where != "training phase":
-        with pytest.raises(c2rl.Interrupted):
+        with pytest.raises(rundir.Interrupted):
             train(cfg, logdir)
         monkeypatch.undo()
     d = Path(logdir)
@@ -1891,19 +1892,19 @@ def other_last_digit(line: bytes) -> bytes:
 @settings(max_examples=60, deadline=None)
 @given(values=st.lists(st.integers(0, 10**6), min_size=1, max_size=8, unique=True), data=st.data())
 def test_covered_rows_are_the_rows_a_checkpoint_wrote_and_every_edit_before_its_cut_is_named(values, data):
-    """c2rl.covered_rows, the one check a resume and experiments.py publish share: with the counters
+    """rundir.covered_rows, the one check a resume and experiments.py publish share: with the counters
     a checkpoint records after k rows, the file's first k rows come back whatever was written
     after them; a shorter file, a cut inside a row, a row added or changed before the cut each
     give a reason; a checkpoint that records the byte count alone is checked on that alone."""
     lines = [json.dumps({"env_steps": v, "loss": v / 7}).encode() + b"\n" for v in values]
     k = data.draw(st.integers(1, len(lines)))
     covered = b"".join(lines[:k])
-    rows, last = c2rl.rows_and_last(covered)
+    rows, last = rundir.rows_and_last(covered)
     counters = {"metrics_bytes": len(covered), "metrics_rows": rows, "metrics_last": last}
     full = b"".join(lines) + data.draw(st.sampled_from([b"", b'{"env_steps": 9']))  # a row being written
-    assert c2rl.covered_rows(full, counters) == (covered, "")
-    assert c2rl.covered_rows(full, {"metrics_bytes": len(covered)}) == (covered, "")
-    assert c2rl.covered_rows(b"", {"metrics_bytes": 0}) == (b"", "")
+    assert rundir.covered_rows(full, counters) == (covered, "")
+    assert rundir.covered_rows(full, {"metrics_bytes": len(covered)}) == (covered, "")
+    assert rundir.covered_rows(b"", {"metrics_bytes": 0}) == (b"", "")
     edits = {"shorter": covered[:-1],
              "cut inside a row": b"x" + full,
              "a row added before the cut": b'{"env_steps": -1}\n' + full,  # rows differ: the count or the last shows it
@@ -1911,9 +1912,9 @@ def test_covered_rows_are_the_rows_a_checkpoint_wrote_and_every_edit_before_its_
     if k > 1:  # the same bytes and the same last row, other rows: only the count shows it
         edits["blank lines for the rows before the last"] = b"\n" * len(b"".join(lines[:k - 1])) + full[len(covered) - len(lines[k - 1]):]
     for edit, edited in edits.items():
-        assert c2rl.covered_rows(edited, counters)[1], edit
+        assert rundir.covered_rows(edited, counters)[1], edit
     for edited in (b"x" + full, b"".join(lines[:k - 1])):  # the byte count alone: a cut inside a row, fewer rows
-        assert c2rl.covered_rows(edited, {"metrics_bytes": len(covered)})[1]
+        assert rundir.covered_rows(edited, {"metrics_bytes": len(covered)})[1]
 
 
 @pytest.mark.parametrize("edit", ["a duplicated row", "a blank line", "CRLF line endings", "a changed row"])
@@ -1975,7 +1976,7 @@ def test_resume_steps_below_the_steps_done_and_huge_threads_are_one_line(interru
 def test_a_stray_file_among_the_episodes_is_not_an_episode(tmp_path):
     for name in ("000000-50.npz", "000012-50.npz", "0x-1.npz", "12-x.npz", "000001-50.npz.tmp"):
         (tmp_path / name).write_bytes(b"")
-    assert [(i, p.name) for i, p in c2rl.episode_files(tmp_path)] == [(0, "000000-50.npz"), (12, "000012-50.npz")]
+    assert [(i, p.name) for i, p in rundir.episode_files(tmp_path)] == [(0, "000000-50.npz"), (12, "000012-50.npz")]
 
 
 def test_an_allocation_too_large_for_the_machine_is_one_line_and_writes_no_run(tmp_path):
@@ -1998,15 +1999,15 @@ def test_a_checkpoint_whose_config_holds_the_run_directory_flags_resumes(interru
 
 def test_an_episode_set_aside_by_an_earlier_stop_is_never_replaced(interrupted_run):
     counters = c2rl.load_checkpoint(interrupted_run)["counters"]
-    late = [p for i, p in c2rl.episode_files(interrupted_run / "episodes") if i >= counters["episodes"]]
+    late = [p for i, p in rundir.episode_files(interrupted_run / "episodes") if i >= counters["episodes"]]
     assert late
     first = {p.name: p.read_bytes() for p in late}
     cfg = c2rl.Config(**c2rl.load_checkpoint(interrupted_run)["config"])
     where = c2rl.RunDirFlags(resume=str(interrupted_run))
-    c2rl.RunDir(cfg, where).set_aside_after(counters["episodes"])
+    rundir.RunDir(cfg, where).set_aside_after(counters["episodes"])
     for p in late:  # a later stop leaves episodes of the same names after the same checkpoint
         p.write_bytes(b"the second stop's " + p.name.encode())
-    c2rl.RunDir(cfg, where).set_aside_after(counters["episodes"])
+    rundir.RunDir(cfg, where).set_aside_after(counters["episodes"])
     aside = {p.name: p.read_bytes() for p in (interrupted_run / "episodes" / "after_checkpoint").iterdir()}
     assert len(aside) == 2 * len(late)
     assert all(aside[name] == b for name, b in first.items())  # the first stop's, untouched
@@ -2045,7 +2046,7 @@ def main_fails(argv, capsys, message, code=2):
 
 
 def test_run_resume_with_a_corrupt_episode_exits_2_before_changing_anything(interrupted_run, capsys):
-    first = c2rl.episode_files(interrupted_run / "episodes")[0][1]
+    first = rundir.episode_files(interrupted_run / "episodes")[0][1]
     first.write_bytes(b"not a zip")
     before = dir_snapshot(interrupted_run)
     main_fails(["--resume", interrupted_run], capsys, "unreadable")
@@ -2053,7 +2054,7 @@ def test_run_resume_with_a_corrupt_episode_exits_2_before_changing_anything(inte
 
 
 def test_run_resume_with_missing_episodes_exits_2_unless_allowed(interrupted_run, capsys):
-    c2rl.episode_files(interrupted_run / "episodes")[1][1].unlink()
+    rundir.episode_files(interrupted_run / "episodes")[1][1].unlink()
     before = dir_snapshot(interrupted_run)
     main_fails(["--resume", interrupted_run], capsys, "missing")
     assert dir_snapshot(interrupted_run) == before
@@ -2062,7 +2063,7 @@ def test_run_resume_with_missing_episodes_exits_2_unless_allowed(interrupted_run
 
 
 def test_run_resume_skips_unreadable_episodes_when_allowed(interrupted_run, capsys):
-    c2rl.episode_files(interrupted_run / "episodes")[0][1].write_bytes(b"not a zip")
+    rundir.episode_files(interrupted_run / "episodes")[0][1].write_bytes(b"not a zip")
     assert c2rl.main(["--resume", str(interrupted_run), "--allow-missing-episodes"]) == 0
     assert c2rl.load_checkpoint(interrupted_run)["counters"]["finished"]
 
@@ -2119,9 +2120,9 @@ def test_run_directory_has_one_writer_and_names_the_pid_that_holds_it(tmp_path, 
                               "--threads", "1", "--logdir", str(run)], stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
-    while time.time() < deadline and c2rl.lock_holder(run) is None:
+    while time.time() < deadline and rundir.lock_holder(run) is None:
         time.sleep(0.05)
-    assert c2rl.lock_holder(run) == first.pid
+    assert rundir.lock_holder(run) == first.pid
     assert experiments.run_status(run) == "running"
     for argv in (["--resume", run], ["--preset", "tiny", "--logdir", run]):
         main_fails([*argv, "--threads", 1], capsys, f"PID {first.pid}")
@@ -2131,7 +2132,7 @@ def test_run_directory_has_one_writer_and_names_the_pid_that_holds_it(tmp_path, 
     first.send_signal(signal.SIGTERM)  # after its first rows
     _, err = first.communicate(timeout=120)
     assert first.returncode == 130 and "SIGTERM" in err and "Traceback" not in err, err
-    assert c2rl.lock_holder(run) is None  # the kernel drops the lock with the process
+    assert rundir.lock_holder(run) is None  # the kernel drops the lock with the process
     steps = [(r["env_steps"], tuple(sorted(r))) for r in read_metrics(run)]
     assert len(steps) == len(set(steps))  # no row written twice
     assert len(list(run.glob("events.out.tfevents.*"))) == 1
@@ -2140,12 +2141,12 @@ def test_run_directory_has_one_writer_and_names_the_pid_that_holds_it(tmp_path, 
 def test_resuming_a_run_still_starting_names_the_pid_that_holds_it(tmp_path, capsys):
     run = tmp_path / "run"  # locked by a process that has not yet written its first checkpoint
     run.mkdir()
-    (run / c2rl.LOCK).write_text("4242")
+    (run / rundir.LOCK).write_text("4242")
     import fcntl
-    with open(run / c2rl.LOCK) as holder:
+    with open(run / rundir.LOCK) as holder:
         fcntl.flock(holder, fcntl.LOCK_EX | fcntl.LOCK_NB)  # another open file: this process sees it held
         main_fails(["--resume", run], capsys, "in use by another c2rl process (PID 4242)")
-    assert sorted(p.name for p in run.iterdir()) == [c2rl.LOCK]
+    assert sorted(p.name for p in run.iterdir()) == [rundir.LOCK]
 
 
 def test_a_lock_taken_before_its_pid_is_written_is_read_when_the_pid_comes(tmp_path, capsys):
@@ -2156,9 +2157,9 @@ def test_a_lock_taken_before_its_pid_is_written_is_read_when_the_pid_comes(tmp_p
     import threading
     run = tmp_path / "run"
     run.mkdir()
-    for check in (lambda: c2rl.lock_holder(run) == 4242,
+    for check in (lambda: rundir.lock_holder(run) == 4242,
                   lambda: main_fails(["--resume", run], capsys, "in use by another c2rl process (PID 4242)")):
-        with open(run / c2rl.LOCK, "w") as holder:
+        with open(run / rundir.LOCK, "w") as holder:
             fcntl.flock(holder, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held, its PID not yet written
             later = threading.Timer(0.3, lambda: (holder.write("4242"), holder.flush()))
             later.start()
@@ -2166,7 +2167,7 @@ def test_a_lock_taken_before_its_pid_is_written_is_read_when_the_pid_comes(tmp_p
                 assert check()
             finally:
                 later.join()
-    assert sorted(p.name for p in run.iterdir()) == [c2rl.LOCK]
+    assert sorted(p.name for p in run.iterdir()) == [rundir.LOCK]
 
 
 def test_run_a_full_disk_is_one_line_and_the_run_resumes_to_the_same_metrics(tmp_path, monkeypatch, capsys, uninterrupted):
@@ -2196,7 +2197,7 @@ def test_run_signal_while_a_video_is_written_is_exit_130_and_leaves_no_partial_m
                 try:
                     os.kill(os.getpid(), signal.SIGTERM)
                     time.sleep(1)
-                except c2rl.Interrupted:
+                except rundir.Interrupted:
                     raise OSError(32, "Broken pipe: ffmpeg stopped") from None
             Path(path).write_bytes(b"part")
             yield
@@ -2278,8 +2279,8 @@ def test_run_a_checkpoint_that_cannot_be_written_is_one_line_and_the_last_one_su
 def test_eta_counts_the_updates_and_acting_steps_still_to_come():
     cfg = config("cpu", steps=20_000, prefill=5000)
     # 15 phases of 70 updates, 20k env steps + 5 evaluations x 5 episodes x 1000 env steps, / repeat 4
-    assert c2rl.eta_seconds(cfg, 0, 0, 0.5, 0.01) == pytest.approx(15 * 70 * 0.5 + (20_000 + 25_000) / 4 * 0.01)
-    assert c2rl.eta_seconds(cfg, 20_000, 5, 0.5, 0.01) == 0
+    assert rundir.eta_seconds(cfg, 0, 0, 0.5, 0.01) == pytest.approx(15 * 70 * 0.5 + (20_000 + 25_000) / 4 * 0.01)
+    assert rundir.eta_seconds(cfg, 20_000, 5, 0.5, 0.01) == 0
 
 
 _RSS_AFTER_FREE = """
@@ -2561,7 +2562,7 @@ def test_analyze_a_truncated_episode_is_one_line(tmp_path, capsys):
     cfg = tiny_cfg(tmp_path, steps=300, prefill=1000)
     logdir = str(tmp_path / "run")
     train(cfg, logdir)
-    episode = c2rl.episode_files(Path(logdir) / "episodes")[-1][1]
+    episode = rundir.episode_files(Path(logdir) / "episodes")[-1][1]
     episode.write_bytes(episode.read_bytes()[:100])
     assert experiments.main(["analyze", logdir]) == 2
     err = capsys.readouterr().err
@@ -2696,7 +2697,7 @@ def test_publish_copies_the_rows_a_checkpoint_covers_and_never_shortens_a_record
 
     def checkpoint(d, covered):  # the counters RunDir.checkpoint records beside the run's state
         data = lines(covered).encode()
-        rows, last = c2rl.rows_and_last(data)
+        rows, last = rundir.rows_and_last(data)
         counters = {"env_steps": 0, "metrics_bytes": len(data), "metrics_rows": rows, "metrics_last": last}
         torch.save({"config": {"task": "cartpole_swingup"}, "agent": {}, "counters": counters},
                    d / "checkpoints" / "latest.pt")
