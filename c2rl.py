@@ -20,34 +20,17 @@ Equation -> function (the tests carry the same numbers: test_eq10_..., test_eq12
     Sec. 3 (MPC) plan_action                       (CVRL's one gradient step on the first action)
     Eq. 15       experiments.py (cosine similarity of latent pairs)
 
-Readings where the paper is ambiguous (each pinned by a test):
-    - Eq. 10 is implemented as written, without -R_min in the numerator.
-    - Eq. 9's sums over t are batch-and-time means, as in CVRL's and Dreamer's code.
-    - Sec. 3 says C2RL acts by MPC "as CVRL does", Sec. 3.2 and Eq. 11-14 describe Dreamer's
-      actor-critic: both, as CVRL's code does — the actor-critic learns in imagination, and every
-      acting step refines the actor's action by one gradient-ascent step on its imagined λ-return
-      (--plan-lr, CVRL's traj_opt_lr 0.003; 0 acts with the actor alone).
-    - The actor sees stop_gradient(z) while imagining (Dreamer's and CVRL's _imagine_ahead).
-    - Initialisation is Keras' (Glorot-uniform, zero biases, orthogonal recurrent kernel), as in
-      both codebases; f_θ1 and f_θ2 have CVRL's ContrastiveObsModel layers.
-    - The evaluation action is tanh(μ) (Actor.mode), not Dreamer's most likely of 100 samples.
-    - The InfoNCE denominators include the positive itself (an anchor is always its own positive).
-    - Free nats clamp the batch-mean KL, as Dreamer v1 does.
-    - An update takes the world model's, actor's and value's gradients before any step (Dreamer
-      v1's and CVRL's order), so imagination runs on the world model before this update's step.
-    - Adam's ε is 1e-7, TensorFlow's default that both codebases train with (make_optimizers).
-    - Mixed precision (--precision bf16, danijar/dreamer's --precision 16 in bf16): layers in bf16,
-      weights, scores, log-likelihoods, KL, returns and gradient norms in float32 (autocast).
+Where the paper is ambiguous this file follows CVRL's and Dreamer v1's code; each reading is
+stated in a line beside its code, listed in README.md (How to read the code) and pinned by a test.
 
 Dimension legend: T sequence length, B batch, N = T·B flattened samples, H imagination
 horizon, A action size, E embedding size, D compatibility size, Z = stoch + deter size of the
 features z_t = [s_t, h_t]. Sequences are time-major: [T, B, ...].
 
 Reading order: config -> the math -> networks -> world model -> behaviour -> optimisation ->
-replay -> environment -> the training loop (make_run, train) -> CLI (main, the one way out);
-everything after the CLI is an appendix that opens, restores and records a run directory (resume,
-logging, ETA, a shared machine), reached only through open_book and resumed_config; it changes
-nothing that is learned.
+replay -> environment -> the training loop -> the checkpoint -> CLI (main, the one way out).
+What a run writes and how it resumes is rundir.py's, the layer below, which learns nothing.
+Performance code (the same numbers, faster) is marked "performance:" where it sits.
 
 Run:  python c2rl.py --task reacher_easy          (see --help for every hyperparameter)
 """
@@ -57,8 +40,6 @@ import argparse
 import copy
 import dataclasses
 import functools
-import json
-import logging
 import math
 import os
 import signal
@@ -78,9 +59,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from rundir import (SIGNALS_RECEIVED, BadInput, Bookkeeping, Interrupted, RunDir, WriteFailed,
-                    cpu_cores, cpu_identity, in_use, interruptible, lock_holder, provenance,
-                    read_checkpoint, record_provenance, say, signals_held, threads_warning)
+from rundir import (RUN_DIR_FLAGS, SIGNALS_RECEIVED, BadInput, Bookkeeping, Interrupted,
+                    NonFiniteLoss, RunDir, RunDirFlags, WriteFailed, check_finite, cpu_cores,
+                    cpu_identity, flag, interruptible, provenance, read_checkpoint,
+                    resumed_settings, say, signals_held, threads_warning)
 
 
 # --- config ---------------------------------------------------------------------------------------
@@ -90,8 +72,7 @@ PLANET_ACTION_REPEAT = {"cartpole": 8, "reacher": 4, "cheetah": 4, "finger": 2, 
 
 
 def arg(default, help, choices: tuple = ()):
-    """A Config field: its default, its --help line, and its allowed values where they are few (the
-    one place --help and validate() read them from)."""
+    """A Config field: its default, --help line and allowed values (read by --help and validate)."""
     return field(default=default, metadata={"help": help, "choices": choices})
 
 
@@ -221,10 +202,6 @@ POSITIVE = ("steps", "action_repeat", "time_limit", "cnn_depth", "deter_size", "
 TYPES = {"bool": bool, "int": int, "float": float, "str": str}  # Config's annotations, as strings
 
 
-def flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
 def validate(cfg: Config) -> None:
     """Raise ValueError with one line for the first bad hyperparameter. Types first (a config read
     back from a checkpoint may hold anything), then each check in order, each evaluated only
@@ -250,8 +227,7 @@ def validate(cfg: Config) -> None:
         lambda: (not cfg.video_dir or Path(cfg.video_dir).is_dir(),
                  f"--video-dir {cfg.video_dir} is not a directory"),
         lambda: (cfg.beta >= 0, f"--beta must be >= 0, got {cfg.beta}"),
-        lambda: (cfg.return_window >= 1,
-                 f"--return-window (M) must be >= 1, got {cfg.return_window}"),
+        lambda: (cfg.return_window >= 1, f"--return-window (M) must be >= 1, got {cfg.return_window}"),
         lambda: (cfg.return_bins >= 1, f"--return-bins (N) must be >= 1, got {cfg.return_bins}"),
         lambda: (0 < cfg.discount <= 1, f"--discount must be in (0, 1], got {cfg.discount}"),
         lambda: (0 <= cfg.lam <= 1, f"--lam must be in [0, 1], got {cfg.lam}"),
@@ -373,9 +349,7 @@ class Encoder(nn.Module):
         chans = [3, depth, 2 * depth, 4 * depth, 8 * depth]
         self.convs = nn.ModuleList(nn.Conv2d(a, b, 4, 2) for a, b in zip(chans, chans[1:]))
         self.out_size = 8 * depth * 2 * 2
-        # the frames arrive channels_last (HWC); weights in the same layout spare oneDNN a reorder
-        # per call (README, Performance)
-        self.to(memory_format=torch.channels_last)
+        self.to(memory_format=torch.channels_last)  # performance: the frames' own layout (HWC)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """obs: uint8 [..., H, W, 3] -> [..., E]. HWC frames viewed as NCHW are channels_last."""
@@ -713,8 +687,7 @@ class Agent(nn.Module):
         return deter, stoch, torch.zeros(batch, self.action_dim, device=device, dtype=deter.dtype)
 
 
-def plan_action(agent: Agent, deter, stoch, action, cfg: Config, noise: dict | None = None
-                ) -> torch.Tensor:
+def plan_action(agent: Agent, deter, stoch, action, cfg: Config, noise: dict | None = None):
     """Sec. 3: C2RL acts by MPC as CVRL does (CVRL's _trajectory_optimization): imagine H steps from
     the posterior state with `action` [N, A] first and the actor after it, then take one
     gradient-ascent step of size plan_lr on `action` along the gradient of its λ-return (Eq. 12).
@@ -762,11 +735,10 @@ def autocast(precision: str, device_type: str):
 
 
 MODULES = {"model": "wm", "actor": "actor", "value": "value"}  # each optimizer's module of Agent
-
-
 ADAM_EPS = 1e-7  # tf.optimizers.Adam's default, which Dreamer v1 and CVRL train with
 
 
+# performance: fused Adam, one kernel per model
 def make_optimizers(agent: Agent, cfg: Config) -> dict:
     """Adam per model, fused: one kernel over all of a model's tensors instead of about ten
     operators per tensor (the same update up to rounding).
@@ -896,14 +868,6 @@ def to_device(sample: dict, device) -> dict:
 
 
 # --- environment ----------------------------------------------------------------------------------
-
-class _QuietAbsl(logging.Filter):
-    def filter(self, record):  # MuJoCo repeats this deprecation at every model compile
-        return "settotalmass" not in record.getMessage()
-
-
-logging.getLogger("absl").addFilter(_QuietAbsl())
-
 
 class DMCEnv:
     """dm_control task from pixels: uint8 [size, size, 3] frames, action repeat, time limit."""
@@ -1064,6 +1028,7 @@ def step_draws(noise: dict, rows: torch.Tensor, t: int) -> dict:
     return draws
 
 
+# performance: an evaluation's episodes play in lockstep, one batch per acting step
 def evaluation_episodes(agent: Agent, envs: list[DMCEnv], noise: dict, device) -> list[dict]:
     """One episode in each of `envs`, side by side: their frames stacked through the encoder, the
     posterior, the actor's evaluation action tanh(μ) and the plan step as one batch, each
@@ -1113,8 +1078,8 @@ class Intervals:
 class Run:
     """What is learned and what it is learned from: the environments, agent, optimizers, replay,
     generators, R_min / R_max, the schedules and the loop's counters (env steps, episodes,
-    evaluations) — nothing about the run directory; checkpoint_state / restore_checkpoint
-    (appendix) save and restore all of it."""
+    evaluations) — nothing about the run directory; checkpoint_state / restore_checkpoint save
+    and restore all of it."""
 
     def __init__(self, cfg: Config, device, backgrounds: dict):
         self.cfg, self.device = cfg, device
@@ -1126,8 +1091,8 @@ class Run:
             self.eval_envs["eval_return_train"] = DMCEnv.from_config(
                 cfg, backgrounds["train"].fork(), EVAL_SEED_OFFSETS["eval_return_train"])
         # the environments that play an evaluation's episodes side by side (start_episodes)
-        self.eval_players = {name: [DMCEnv.from_config(cfg, None if env.background is None else env.background.fork(),
-                                                       EVAL_SEED_OFFSETS[name])
+        fork = lambda env: None if env.background is None else env.background.fork()
+        self.eval_players = {name: [DMCEnv.from_config(cfg, fork(env), EVAL_SEED_OFFSETS[name])
                                     for _ in range(cfg.eval_episodes)]
                              for name, env in self.eval_envs.items()}
         self.agent = Agent(cfg, self.env.action_dim).to(device)
@@ -1146,28 +1111,9 @@ def fork_rng(device: torch.device, enabled: bool = True):
     return torch.random.fork_rng(devices=[device] if device.type == "cuda" else [], enabled=enabled)
 
 
-def train_batch(agent: Agent, opts: dict, replay: Replay, return_range: ReturnRange, cfg: Config,
-                device) -> dict:
+def train_batch(agent: Agent, opts: dict, replay: Replay, return_range: ReturnRange, cfg, device):
     """One update on a batch sampled from the replay."""
     return update(agent, opts, sample_batch(replay, return_range, cfg, device), cfg)
-
-
-class NonFiniteLoss(RuntimeError):
-    """A loss became NaN or inf: the run stops (exit 3) at its last good checkpoint."""
-    code = 3
-
-
-def check_finite(stacked: torch.Tensor, names: list, env_steps: int):
-    """stacked [updates, K] metrics: name the losses of the first update that went non-finite."""
-    bad = ~torch.isfinite(stacked)
-    if bad.any():
-        first = int(bad.any(1).nonzero()[0])
-        named = [n for n, b in zip(names, bad[first]) if b]
-        # the cause, not the sum
-        named = [n for n in named if n.startswith("loss_") and n != "loss_model"] or named
-        value = stacked[first, names.index(named[0])].item()
-        raise NonFiniteLoss(f"{', '.join(named)} became {value} at update {first + 1} of the phase "
-                            f"ending at env step {env_steps}; stopping")
 
 
 def collect(run: Run, cfg: Config) -> dict:
@@ -1221,6 +1167,7 @@ def evaluate(run: Run, cfg: Config, lockstep: bool = True) -> dict:
     return {"mean_returns": means, "episodes": episodes}
 
 
+# performance: a kept heap, no page faults per update (docs/performance.md)
 def keep_freed_memory():
     """Ask glibc to serve every allocation from the heap and never give it back to the kernel
     (M_MMAP_MAX = 0, M_TRIM_THRESHOLD = -1): otherwise an update's multi-MB activations are fresh
@@ -1284,7 +1231,7 @@ def train(cfg: Config, where: RunDirFlags | None = None, quiet: bool = False,
     """Train C2RL per cfg in the run directory `where` names (resuming where.resume when set) ->
     summary (final eval return, env steps, seconds, logdir). Dreamer's loop: prefill with random
     actions, then collect an episode -> train every train_every env steps -> evaluate every
-    eval_every env steps. `book` (appendix: Bookkeeping) is told each phase's result — it writes
+    eval_every env steps. `book` (rundir.Bookkeeping) is told each phase's result — it writes
     the run directory, the logs and the progress — and checkpoints at the loop's top, the one
     point where the run is consistent."""
     run = make_run(cfg, quiet)
@@ -1312,45 +1259,9 @@ def train(cfg: Config, where: RunDirFlags | None = None, quiet: bool = False,
 # --- the checkpoint: a run's whole state, saved and restored (the run directory: rundir.py) -----
 
 def load_checkpoint(run_dir: Path, prefix: str = "--resume ") -> dict:
-    """checkpoints/latest.pt of a run directory (rundir.read_checkpoint), its config this version's
-    settings, or BadInput with one line (prefix + run_dir: why)."""
-    ckpt = read_checkpoint(run_dir, prefix)
-    known = {f.name for f in dataclasses.fields(Config)}
-    unknown = sorted(set(ckpt["config"]) - known - set(RUN_DIR_FLAGS))
-    if unknown:
-        raise BadInput(f"{prefix}{run_dir}: the checkpoint was written by another version of c2rl "
-                       f"(unknown settings: {', '.join(unknown)})")
-    ckpt["config"] = {k: v for k, v in ckpt["config"].items() if k in known}  # older ones held
-    return ckpt  # the run-directory flags too
-
-
-# may differ from the checkpoint's config on --resume
-RESUMABLE_CHANGES = ("steps", "device", "threads")
-
-
-def resumed_config(given: dict, where: RunDirFlags) -> Config:
-    """--resume RUN: the run's own config, which explicit flags may not contradict (but for
-    RESUMABLE_CHANGES, and --precision auto, which means what the run resolved it to)."""
-    if not where.resume:
-        raise BadInput("--resume needs a run directory")
-    if (pid := lock_holder(Path(where.resume))) is not None:  # a run still starting has no checkpoint
-        raise in_use(where.resume, pid)
-    ckpt = load_checkpoint(Path(where.resume))
-    saved = ckpt["config"]
-    if where.logdir and Path(where.logdir).resolve() != Path(where.resume).resolve():
-        raise BadInput(f"--resume {where.resume} continues the run in its own directory; "
-                       f"drop --logdir {where.logdir}")
-    given = {k: v for k, v in given.items() if not (k == "precision" and v == "auto")}
-    clash = [f"{flag(k)} {v} (the run has {saved.get(k)})" for k, v in given.items()
-             if k not in RESUMABLE_CHANGES and saved.get(k) != v]
-    if clash:
-        may = ", ".join(flag(k) for k in RESUMABLE_CHANGES)
-        raise BadInput(f"--resume {where.resume}: {', '.join(clash)}; only {may} may change")
-    done = ckpt["counters"].get("env_steps", 0)
-    if "steps" in given and isinstance(given["steps"], int) and given["steps"] < done:
-        raise BadInput(f"--resume {where.resume}: --steps {given['steps']} is below the {done} "
-                       f"env steps the run has done; give --steps {done} or more")
-    return Config(**{**saved, **given})
+    """checkpoints/latest.pt of a run directory, its config holding this version's settings only
+    (rundir.read_checkpoint), or BadInput with one line (prefix + run_dir: why)."""
+    return read_checkpoint(run_dir, prefix, settings={f.name for f in dataclasses.fields(Config)})
 
 
 def _named_envs(run: Run) -> dict:
@@ -1401,15 +1312,14 @@ def restore_checkpoint(run: Run, ckpt: dict):
         g.bit_generator.state = rng[k]
 
 
-def open_book(asked: Config, run: Run, where: RunDirFlags, quiet: bool,
-              preset_note: str = "") -> "Bookkeeping":
+def open_book(asked: Config, run: Run, where: RunDirFlags, quiet: bool, preset_note: str = ""):
     """The run directory of `run` before its loop: checked (nothing written yet), its costs
     measured, locked, then restored from its checkpoint on --resume (or given its first one), and
     config.json and run.json written -> the Bookkeeping the loop reports to. A resumed run that
     had already finished comes back with book.done set and its directory unchanged. `asked` is the
     config train was given (its --precision, before make_run resolved it)."""
     cfg, device = run.cfg, run.device
-    rundir = RunDir(cfg, where, load_checkpoint)  # before any write: a bad directory leaves everything as it was
+    rundir = RunDir(cfg, where, load_checkpoint)  # checks only: a bad directory stays as it was
     try:  # the lock is released however this ends (acquire() takes it below)
         warning = "" if quiet or device.type != "cpu" else threads_warning(torch.get_num_threads())
         update_s, step_s = measure_costs(run, cfg, device)
@@ -1425,23 +1335,13 @@ def open_book(asked: Config, run: Run, where: RunDirFlags, quiet: bool,
                 rundir.release()
                 book.done = True
                 return book  # nothing to do, nothing changed
-            rundir.check_metrics()
-            stored = rundir.stored_episodes(run.counters["episodes"])
-            rundir.prepare()
-            rundir.set_aside_after(run.counters["episodes"])  # only now, with all the resume needs
-            for ep in stored:
+            for ep in rundir.reopen(run.counters["episodes"]):
                 run.replay.add(ep)
-            rundir.record["finished"] = False
         else:
             rundir.prepare()
             rundir.checkpoint(checkpoint_state(run), None, 0.0)  # from now on, the directory resumes
-        try:
-            (rundir.path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
-            record_provenance(rundir.path / "run.json", run.counters["env_steps"],
-                              provenance(device, cfg.precision), rundir.record["run_id"])
-        except OSError as e:
-            raise WriteFailed(f"cannot write to {rundir.path} ({e.strerror or type(e).__name__}); "
-                              f"continue with --resume {rundir.path}") from None
+        rundir.write_records(dataclasses.asdict(cfg), run.counters["env_steps"],
+                             provenance(device, cfg.precision))
         why_precision = resolve_precision(asked.precision, device)[1]
         book.start(update_s, step_s, f"preset {cfg.preset}{preset_note} | precision "
                                      f"{cfg.precision} ({why_precision})", warning)
@@ -1475,8 +1375,7 @@ def synthetic_batch(cfg: Config, action_dim: int, device) -> dict:
             "bins": torch.randint(0, cfg.return_bins, (T, B), device=device)}
 
 
-def time_update(agent: Agent, cfg: Config, device, repeats: int = 1,
-                warmup: int = 1) -> tuple[float, float]:
+def time_update(agent: Agent, cfg: Config, device, repeats: int = 1, warmup: int = 1) -> tuple:
     """Median seconds of `update`'s two parts on a synthetic batch, after `warmup` untimed updates:
     the world model's (Eq. 9 and its gradients) and the behaviour's (Eq. 13-14, their gradients
     and the three optimizer steps). Restores every parameter and RNG afterwards, so a timed run
@@ -1504,18 +1403,6 @@ def sync(device):
 
 
 # --- CLI ------------------------------------------------------------------------------------------
-
-@dataclass
-class RunDirFlags:
-    """Where a run is written and how a resume treats its files: bookkeeping, not learning (the
-    "run directory" group of --help; config.json and the checkpoint do not hold them)."""
-    logdir: str = arg("", "run directory (empty: runs/{task}__{method}__seed{seed}__{time})")
-    resume: str = arg("", "continue the run in this directory from its checkpoints/latest.pt")
-    allow_missing_episodes: bool = arg(False, "--resume: go on when stored episodes are missing or "
-                                              "unreadable, with a smaller replay")
-    allow_short_metrics: bool = arg(False, "--resume: go on when metrics.jsonl is shorter than its "
-                                           "checkpoint says (its partial last row set aside)")
-
 
 class Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, no usage block: the valid task list alone is long
@@ -1557,9 +1444,6 @@ def parse_flags(argv=None) -> tuple[Parser, dict]:
     return parser, vars(parser.parse_args(argv))
 
 
-RUN_DIR_FLAGS = tuple(f.name for f in dataclasses.fields(RunDirFlags))
-
-
 def parse_config(argv=None, flags: tuple | None = None) -> tuple[Config, RunDirFlags]:
     """argv (or parse_flags' result) -> (validated Config: preset first, then explicit flags;
     the run directory's flags); exits 2 on bad input."""
@@ -1567,8 +1451,8 @@ def parse_config(argv=None, flags: tuple | None = None) -> tuple[Config, RunDirF
     where = {k: v for k, v in given.items() if k in RUN_DIR_FLAGS}
     given = {k: v for k, v in given.items() if k not in RUN_DIR_FLAGS}
     try:
-        cfg = (resumed_config(given, RunDirFlags(**where)) if "resume" in where else
-               new_config(given))
+        cfg = (Config(**resumed_settings(given, RunDirFlags(**where), load_checkpoint))
+               if "resume" in where else new_config(given))
         validate(cfg)
     except (BadInput, TypeError) as e:  # TypeError: a checkpoint's config with unknown fields
         parser.error(str(e))
@@ -1604,9 +1488,9 @@ def main(argv=None) -> int:
             return 130
     if summary.get("already_finished"):
         say(f"c2rl: {summary['logdir']} already finished its {summary['env_steps']} env steps")
-        return 0
-    say(f"c2rl: done | eval_return {summary['eval_return']:.1f} | {summary['env_steps']} env "
-        f"steps | {summary['seconds'] / 60:.1f} min | {summary['logdir']}")
+    else:
+        say(f"c2rl: done | eval_return {summary['eval_return']:.1f} | {summary['env_steps']} env "
+            f"steps | {summary['seconds'] / 60:.1f} min | {summary['logdir']}")
     return 0
 
 

@@ -20,7 +20,9 @@ The guarantees (docs/run-directory.md) are pinned by test_rundir.py.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
+import logging
 import os
 import platform
 import re
@@ -29,6 +31,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +39,14 @@ import torch
 
 
 # --- stops: errors, signals and the console ---------------------------------------------------
+
+class _QuietAbsl(logging.Filter):
+    def filter(self, record):  # MuJoCo repeats this deprecation at every model compile
+        return "settotalmass" not in record.getMessage()
+
+
+logging.getLogger("absl").addFilter(_QuietAbsl())
+
 
 class BadInput(ValueError):
     """Bad flags or input files: one line and exit 2, with nothing changed."""
@@ -46,6 +57,24 @@ class WriteFailed(Exception):
     """A write that failed (a full disk, a read-only or vanished directory): one line with the
     --resume that continues the run, exit 2; what was written before stays intact."""
     code = 2
+
+
+class NonFiniteLoss(RuntimeError):
+    """A loss became NaN or inf: the run stops (exit 3) at its last good checkpoint."""
+    code = 3
+
+
+def check_finite(stacked: torch.Tensor, names: list, env_steps: int):
+    """stacked [updates, K] metrics: name the losses of the first update that went non-finite."""
+    bad = ~torch.isfinite(stacked)
+    if bad.any():
+        first = int(bad.any(1).nonzero()[0])
+        named = [n for n, b in zip(names, bad[first]) if b]
+        # the cause, not the sum
+        named = [n for n in named if n.startswith("loss_") and n != "loss_model"] or named
+        value = stacked[first, names.index(named[0])].item()
+        raise NonFiniteLoss(f"{', '.join(named)} became {value} at update {first + 1} of the phase "
+                            f"ending at env step {env_steps}; stopping")
 
 
 class Interrupted(KeyboardInterrupt):
@@ -184,10 +213,11 @@ def episode_files(directory: Path) -> list[tuple[int, Path]]:
                   if (m := EPISODE_NAME.fullmatch(p.name)))
 
 
-def read_checkpoint(run_dir: Path, prefix: str = "--resume ") -> dict:
-    """checkpoints/latest.pt of a run directory as torch.load gives it (tensors only, no code: a
-    weights_only load), or BadInput with one line (prefix + run_dir: why). What it must hold is
-    c2rl.load_checkpoint's to check."""
+def read_checkpoint(run_dir: Path, prefix: str = "--resume ", settings=None) -> dict:
+    """checkpoints/latest.pt of a run directory (a weights_only load: tensors and plain data, no
+    code), or BadInput with one line (prefix + run_dir: why). settings: the names a config may
+    hold (c2rl's Config); one it does not know is another version's checkpoint, and the run
+    directory's own flags, which older checkpoints held in their config, are dropped."""
     path = Path(run_dir) / "checkpoints" / "latest.pt"
     where = f"{prefix}{run_dir}"
     if not path.exists():
@@ -199,6 +229,12 @@ def read_checkpoint(run_dir: Path, prefix: str = "--resume ") -> dict:
         ckpt["config"], ckpt["agent"], ckpt["counters"]
     except Exception as e:
         raise BadInput(f"{where}: checkpoint {path} is unreadable ({type(e).__name__})") from None
+    if settings is not None:
+        unknown = sorted(set(ckpt["config"]) - set(settings) - set(RUN_DIR_FLAGS))
+        if unknown:
+            raise BadInput(f"{where}: the checkpoint was written by another version of c2rl "
+                           f"(unknown settings: {', '.join(unknown)})")
+        ckpt["config"] = {k: v for k, v in ckpt["config"].items() if k in settings}
     return ckpt
 
 
@@ -268,6 +304,63 @@ def lock_holder(path: Path) -> int | None:
 def _holds_files(path: Path) -> bool:
     return path.exists() and (not path.is_dir() or any(p.is_file() and p.name != LOCK
                                                        for p in path.rglob("*")))
+
+
+# --- the run directory's flags, and what a resume may change ---------------------------------------
+
+def flag(name: str) -> str:
+    """A setting's command-line flag: beta -> --beta, batch_size -> --batch-size."""
+    return "--" + name.replace("_", "-")
+
+
+def option(default, help: str):
+    """A RunDirFlags field: its default and its --help line (c2rl.build_parser reads both)."""
+    return field(default=default, metadata={"help": help, "choices": ()})
+
+
+@dataclass
+class RunDirFlags:
+    """Where a run is written and how a resume treats its files: bookkeeping, not learning (the
+    "run directory" group of --help; config.json and the checkpoint do not hold them)."""
+    logdir: str = option("", "run directory (empty: runs/{task}__{method}__seed{seed}__{time})")
+    resume: str = option("", "continue the run in this directory from its checkpoints/latest.pt")
+    allow_missing_episodes: bool = option(False, "--resume: go on when stored episodes are "
+                                                 "missing or unreadable, with a smaller replay")
+    allow_short_metrics: bool = option(False, "--resume: go on when metrics.jsonl is shorter than "
+                                              "its checkpoint says (its partial last row set aside)")
+
+
+RUN_DIR_FLAGS = tuple(f.name for f in dataclasses.fields(RunDirFlags))
+
+
+# may differ from the checkpoint's config on --resume
+RESUMABLE_CHANGES = ("steps", "device", "threads")
+
+
+def resumed_settings(given: dict, where: RunDirFlags, load_checkpoint=read_checkpoint) -> dict:
+    """--resume RUN: the run's own config (its checkpoint's, as load_checkpoint reads it) under the
+    flags given explicitly ({name: value}), which may not contradict it but for RESUMABLE_CHANGES
+    and --precision auto (which means what the run resolved it to) -> the settings, as a dict."""
+    if not where.resume:
+        raise BadInput("--resume needs a run directory")
+    if (pid := lock_holder(Path(where.resume))) is not None:  # a run still starting has no checkpoint
+        raise in_use(where.resume, pid)
+    ckpt = load_checkpoint(Path(where.resume))
+    saved = ckpt["config"]
+    if where.logdir and Path(where.logdir).resolve() != Path(where.resume).resolve():
+        raise BadInput(f"--resume {where.resume} continues the run in its own directory; "
+                       f"drop --logdir {where.logdir}")
+    given = {k: v for k, v in given.items() if not (k == "precision" and v == "auto")}
+    clash = [f"{flag(k)} {v} (the run has {saved.get(k)})" for k, v in given.items()
+             if k not in RESUMABLE_CHANGES and saved.get(k) != v]
+    if clash:
+        may = ", ".join(flag(k) for k in RESUMABLE_CHANGES)
+        raise BadInput(f"--resume {where.resume}: {', '.join(clash)}; only {may} may change")
+    done = ckpt["counters"].get("env_steps", 0)
+    if "steps" in given and isinstance(given["steps"], int) and given["steps"] < done:
+        raise BadInput(f"--resume {where.resume}: --steps {given['steps']} is below the {done} "
+                       f"env steps the run has done; give --steps {done} or more")
+    return {**saved, **given}
 
 
 # --- the run directory ------------------------------------------------------------------------
@@ -482,6 +575,27 @@ class RunDir:
                 while target.exists():  # set aside by an earlier stop: never replaced
                     target, k = aside / f"{path.stem}.{k}{path.suffix}", k + 1
                 os.replace(path, target)
+
+    def reopen(self, episodes: int) -> list[dict]:
+        """A resume's files, once its checkpoint is restored: metrics.jsonl checked against it, the
+        `episodes` stored episodes read, the sub-directories proved writable, and only then, with
+        all that the resume needs in hand, what was written after the checkpoint set aside -> the
+        stored episodes, for the replay."""
+        self.check_metrics()
+        stored = self.stored_episodes(episodes)
+        self.prepare()
+        self.set_aside_after(episodes)
+        self.record["finished"] = False
+        return stored
+
+    def write_records(self, config: dict, env_steps: int, run_info: dict):
+        """config.json (the run's settings) and this start's entry in run.json (provenance)."""
+        try:
+            (self.path / "config.json").write_text(json.dumps(config, indent=1))
+            record_provenance(self.path / "run.json", env_steps, run_info, self.record["run_id"])
+        except OSError as e:
+            raise WriteFailed(f"cannot write to {self.path} ({e.strerror or type(e).__name__}); "
+                              f"continue with --resume {self.path}") from None
 
     def stored_episodes(self, count: int) -> list[dict]:
         """The episodes 0..count-1 the checkpoint's replay held, all read before anything is
