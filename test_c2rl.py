@@ -32,7 +32,10 @@ signal.signal(signal.SIGINT, signal.default_int_handler)
 settings.register_profile("ci", derandomize=True, max_examples=40, deadline=None, print_blob=True)
 settings.register_profile("dev", max_examples=300, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
-torch.set_num_threads(2)
+# one core per pytest-xdist worker: two workers on two threads each would oversubscribe the two
+# cores, and a tiny run then takes five times as long
+THREADS = max(1, c2rl.cpu_cores() // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+torch.set_num_threads(THREADS)
 
 HERE = Path(__file__).parent
 floats = st.floats(-10, 10, allow_nan=False, width=32)
@@ -50,8 +53,8 @@ def config(preset: str = "tiny", task: str = "reacher_easy", **kw) -> c2rl.Confi
 
 
 def tiny_cfg(tmp_path, **kw) -> c2rl.Config:
-    """A tiny run on two threads (train() writes it to tmp_path/run)."""
-    return config("tiny", **{"threads": 2, **kw})
+    """A tiny run on THREADS threads (train() writes it to tmp_path/run)."""
+    return config("tiny", **{"threads": THREADS, **kw})
 
 
 def train(cfg: c2rl.Config, logdir, resume: bool = False, **flags) -> dict:

@@ -117,7 +117,7 @@ def test_cpu_identity_names_family_and_model_which_a_model_name_alone_does_not()
 
 
 def test_run_json_records_the_code_the_machine_and_every_start_of_the_run(tmp_path):
-    cfg = tiny_cfg(tmp_path, steps=200, eval_every=1000)
+    cfg = tiny_cfg(tmp_path, steps=200, eval_every=1000, threads=2)
     logdir = str(tmp_path / "run")
     train(cfg, logdir)
     train(dataclasses.replace(cfg, steps=300, threads=1), logdir, resume=True)
@@ -670,7 +670,7 @@ def test_run_logdir_that_is_a_file_says_so_and_advises_no_resume(tmp_path, capsy
 
 def test_run_directory_has_one_writer_and_names_the_pid_that_holds_it(tmp_path, capsys):
     run = tmp_path / "run"
-    first = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--steps", "1500",
+    first = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--steps", "100000",
                               "--threads", "1", "--logdir", str(run)], stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
