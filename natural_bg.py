@@ -86,11 +86,39 @@ def resize_nearest(frames: np.ndarray, size: int) -> np.ndarray:
     return frames[:, rows][:, :, cols]
 
 
+# what a pickle of numpy arrays and plain containers names: loading it builds nothing else
+ARRAY_PICKLE_GLOBALS = {(module, name) for module in ("numpy.core.multiarray", "numpy._core.multiarray")
+                        for name in ("_reconstruct", "scalar")} | {
+    (module, "_frombuffer") for module in ("numpy.core.numeric", "numpy._core.numeric")} | {
+    ("numpy", "ndarray"), ("numpy", "dtype"), ("_codecs", "encode")}  # protocols 0-2 write bytes so
+
+
+class ArrayUnpickler(pickle.Unpickler):
+    """pickle.Unpickler that builds numpy arrays and the containers CVRL's files hold (lists, tuples,
+    dicts, numbers, strings) and refuses every other global: loading someone's video folder never
+    runs their code."""
+
+    def find_class(self, module, name):
+        if (module, name) in ARRAY_PICKLE_GLOBALS:
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"it names {module}.{name}, which is not a numpy array")
+
+
+def load_pickled_arrays(path: Path):
+    """A .pkl of arrays (CVRL's natural_train.pkl / natural_valid.pkl) through ArrayUnpickler, or
+    VideoSourceError naming the file when it holds anything else."""
+    with open(path, "rb") as f:
+        try:
+            return ArrayUnpickler(f).load()
+        except pickle.UnpicklingError as e:
+            raise VideoSourceError(f"{path}: not loaded, {e}: only numpy arrays and plain containers "
+                                   f"are read from a pickle") from None
+
+
 def load_arrays(path: Path, size: int, max_videos: int, max_frames: int) -> list[np.ndarray]:
     """CVRL's (videos, frames, C, H, W) arrays from .pkl / .npy / .npz -> list of uint8 [F, size, size, 3]."""
     if path.suffix == ".pkl":
-        with open(path, "rb") as f:
-            data = np.asarray(pickle.load(f))
+        data = np.asarray(load_pickled_arrays(path))
     elif path.suffix == ".npz":
         with np.load(path) as z:
             data = np.asarray(z[z.files[0]])

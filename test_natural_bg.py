@@ -213,6 +213,35 @@ def test_natural_uses_cvrls_file_names_for_the_two_splits(tmp_path):
     assert natural_bg.load_source(tmp_path, 64, "test", quiet=True).videos[0].max() == 200
 
 
+class WritesAFile:
+    """A pickle that, loaded with pickle.load, writes a file: what a hostile video folder holds."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+@pytest.mark.parametrize("name", ["natural_train.pkl", "clips.pkl"])
+def test_loading_a_video_folder_runs_no_code_from_its_pickles(name, tmp_path, capsys):
+    videos, written = tmp_path / "videos", tmp_path / "written-by-the-pickle"
+    held_out = videos / ("natural_valid.pkl" if name == "natural_train.pkl" else "test/clip.pkl")
+    held_out.parent.mkdir(parents=True)
+    held_out.write_bytes(pickle.dumps(np.zeros((1, 2, 3, 8, 8), np.uint8)))
+    train = videos / (name if name == "natural_train.pkl" else f"train/{name}")  # CVRL's names, or any name
+    train.parent.mkdir(exist_ok=True)
+    train.write_bytes(pickle.dumps([np.zeros((1, 2, 3, 8, 8), np.uint8), WritesAFile(written)]))
+    with pytest.raises(natural_bg.VideoSourceError, match=f"{name}: not loaded, it names io.open"):
+        natural_bg.load_source(videos, 64, "train", quiet=True)
+    err = main_fails(["--preset", "tiny", "--background", "natural", "--video-dir", videos, "--logdir",
+                      tmp_path / "run"], capsys, f"{name}: not loaded")
+    assert len(err.strip().splitlines()) == 1 and not written.exists() and not (tmp_path / "run").exists()
+    for protocol in range(pickle.HIGHEST_PROTOCOL + 1):  # arrays and CVRL's containers still load
+        train.write_bytes(pickle.dumps([np.full((2, 3, 8, 8), 7, np.uint8)], protocol=protocol))  # a list of videos
+        assert natural_bg.load_source(videos, 64, "train", quiet=True).videos[0].max() == 7
+
+
 def test_natural_rendered_frames_hold_the_video_pixels_behind_the_agent():
     magenta = np.zeros((3, 64, 64, 3), np.uint8)
     magenta[..., 0], magenta[..., 2] = 255, 255  # a colour no dm_control scene has
