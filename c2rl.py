@@ -1,4 +1,4 @@
-"""C2RL: Constrained Contrastive Reinforcement Learning, in one file.
+"""C2RL: Constrained Contrastive Reinforcement Learning, the algorithm (python c2rl.py --help).
 
 Reproduces Wang, Yang, Wang & Lan, "Constrained Contrastive Reinforcement Learning" (C2RL): a
 Dreamer-style agent (Hafner et al., 2019a) whose RSSM world model is trained without pixel
@@ -31,8 +31,6 @@ Reading order: config -> the math -> networks -> world model -> behaviour -> opt
 replay -> environment -> the training loop -> the checkpoint -> CLI (main, the one way out).
 What a run writes and how it resumes is rundir.py's, the layer below, which learns nothing.
 Performance code (the same numbers, faster) is marked "performance:" where it sits.
-
-Run:  python c2rl.py --task reacher_easy          (see --help for every hyperparameter)
 """
 from __future__ import annotations
 
@@ -48,9 +46,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-if __name__ == "__main__":  # Ctrl-C while torch and dm_control load: one line, no traceback
-    signal.signal(signal.SIGINT, lambda *_: (sys.stderr.write("c2rl: interrupted while starting\n"),
-                                             os._exit(130)))
+if __name__ == "__main__":  # a stop while torch and dm_control load: one line, no traceback
+    for _sig in {signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", signal.SIGTERM)}:
+        signal.signal(_sig, lambda *_: (sys.stderr.write("c2rl: interrupted while starting\n"),
+                                        os._exit(130)))
 # headless: Mesa's EGL needs no setup; glfw needs a display
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -59,9 +58,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from rundir import (RUN_DIR_FLAGS, SIGNALS_RECEIVED, BadInput, Bookkeeping, Interrupted,
-                    NonFiniteLoss, RunDir, RunDirFlags, WriteFailed, check_finite, cpu_cores,
-                    cpu_identity, flag, interruptible, provenance, read_checkpoint,
+from rundir import (RUN_DIR_FLAGS, SIGNALS_RECEIVED, STOP_SIGNALS, BadInput, Bookkeeping,
+                    Interrupted, NonFiniteLoss, RunDir, RunDirFlags, WriteFailed, check_finite,
+                    cpu_cores, cpu_identity, flag, interruptible, provenance, read_checkpoint,
                     resumed_settings, say, signals_held, threads_warning)
 
 
@@ -1495,6 +1494,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    for sig in (signal.SIGINT, signal.SIGTERM):  # main handles them; a late one waits for the exit
+    for sig in STOP_SIGNALS:  # main handles them; a late one waits for the exit
         signal.signal(sig, signal.SIG_IGN)
     sys.exit(main())

@@ -43,9 +43,10 @@ from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-if __name__ == "__main__":  # Ctrl-C while torch and dm_control load: one line, no traceback
-    signal.signal(signal.SIGINT, lambda *_: (sys.stderr.write("experiments: interrupted while starting\n"),
-                                             os._exit(130)))
+if __name__ == "__main__":  # a stop while torch and dm_control load: one line, no traceback
+    for _sig in {signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", signal.SIGTERM)}:
+        signal.signal(_sig, lambda *_: (sys.stderr.write("experiments: interrupted while starting\n"),
+                                        os._exit(130)))
 
 import numpy as np
 import torch
@@ -741,15 +742,18 @@ def sweep(tasks, methods, betas, seeds, root: Path, passthrough: list[str], para
         try:
             futures = [pool.submit(launch, job[4], root, passthrough, job[2], children) for job in jobs]
             codes = [f.result() for f in futures]
-        except KeyboardInterrupt:  # no run starts after it; the running ones stop at their checkpoints
-            previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C waits for them
+        except KeyboardInterrupt as e:  # no run starts after it; the running ones stop at their checkpoints
+            # a second signal waits for them
+            previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in rundir.STOP_SIGNALS}
             try:
                 stopped = children.stop()
                 pool.shutdown(wait=True, cancel_futures=True)
             finally:
-                signal.signal(signal.SIGINT, previous)
-            raise SweepInterrupted(f"sweep interrupted: {stopped} running run(s) stopped at their last "
-                                   f"checkpoint, none started after; the same command resumes them") from None
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
+            raise SweepInterrupted(f"sweep interrupted by {e or 'SIGINT'}: {stopped} running run(s) stopped "
+                                   f"at their last checkpoint, none started after; the same command resumes "
+                                   f"them") from None
         pool.shutdown()
     for (name, *_), code in zip(jobs, codes):
         if code in ("finished", "running"):
@@ -1362,11 +1366,18 @@ def main(argv=None) -> int:
         print(f"experiments: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:  # a sweep's runs stop at their own checkpoints; started again, it resumes them
-        print(f"experiments: {e or 'interrupted'}", file=sys.stderr)
+        print(f"experiments: {e}" if isinstance(e, SweepInterrupted) else
+              f"experiments: interrupted by {e or 'SIGINT'}", file=sys.stderr)
         return 130
     return 0
 
 
+def _stop(signum, frame):
+    """Every stop signal (Ctrl-C, kill, a closed terminal) as Ctrl-C is: a sweep stops its runs."""
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 if __name__ == "__main__":
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # loaded: Ctrl-C is KeyboardInterrupt again
+    for sig in rundir.STOP_SIGNALS:  # loaded: each stop signal is a KeyboardInterrupt naming it
+        signal.signal(sig, _stop)
     sys.exit(main())

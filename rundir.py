@@ -5,7 +5,7 @@ here imports c2rl.py (standard library, numpy, torch): the training loop hands i
 Bookkeeping, which writes them to a RunDir. What a checkpoint holds, how a run is restored from
 one, and the Config are the algorithm's, so they stay in c2rl.py and come in as arguments.
 
-    stops        BadInput / WriteFailed (one line, exit 2), Interrupted (SIGINT, SIGTERM, a
+    stops        BadInput / WriteFailed (one line, exit 2), Interrupted (STOP_SIGNALS, a
                  closed console: exit 130), interruptible (the signal handlers), signals_held
     files        atomic_write, save_episode / episode_files, read_checkpoint, covered_rows
     one writer   the .lock flock (lock_holder names the PID that holds it)
@@ -77,8 +77,12 @@ def check_finite(stacked: torch.Tensor, names: list, env_steps: int):
                             f"ending at env step {env_steps}; stopping")
 
 
+# what a user or a system sends to stop a process: Ctrl-C, kill, a closed terminal or ssh session
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, *([signal.SIGHUP] if hasattr(signal, "SIGHUP") else []))
+
+
 class Interrupted(KeyboardInterrupt):
-    """SIGINT or SIGTERM, named; a run stops at its last checkpoint and says how to continue it."""
+    """One of STOP_SIGNALS, named; a run stops at its last checkpoint and says how to continue it."""
 
 
 class ConsoleClosed(Interrupted):
@@ -89,7 +93,7 @@ SIGNALS_RECEIVED = []  # names, in order: a write that failed because a signal s
 
 
 def _interrupt(signum, frame):
-    """The first SIGINT / SIGTERM raises Interrupted; a later one (a second Ctrl-C while the run
+    """The first of STOP_SIGNALS raises Interrupted; a later one (a second Ctrl-C while the run
     stops) is only noted, so the stop finishes closing its files and renderers."""
     SIGNALS_RECEIVED.append(signal.Signals(signum).name)
     if len(SIGNALS_RECEIVED) == 1:
@@ -106,11 +110,11 @@ def stop_if_signalled():
 
 @contextlib.contextmanager
 def interruptible():
-    """The one place signal handlers are installed: inside, SIGINT and SIGTERM raise Interrupted
+    """The one place signal handlers are installed: inside, STOP_SIGNALS raise Interrupted
     (the first one), and an Interrupted that a __del__ dropped prints no traceback (the stop comes
     at the next checkpoint); the handlers found are restored after, and the signals forgotten."""
     SIGNALS_RECEIVED.clear()
-    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous = {sig: signal.signal(sig, _interrupt) for sig in STOP_SIGNALS}
     hook = sys.unraisablehook
     sys.unraisablehook = lambda u: None if isinstance(u.exc_value, Interrupted) else hook(u)
     try:
@@ -124,13 +128,13 @@ def interruptible():
 
 @contextlib.contextmanager
 def signals_held():
-    """SIGINT and SIGTERM held back while MuJoCo builds a native object, then raised again: a stop
+    """STOP_SIGNALS held back while MuJoCo builds a native object, then raised again: a stop
     inside a constructor would leave a half-built object whose __del__ fails at exit. (Python's
     handlers, not the thread's signal mask: MuJoCo renders on a thread of its own.)"""
     held = []
     try:
         before = {sig: signal.signal(sig, lambda sig, frame: held.append(sig))
-                  for sig in (signal.SIGINT, signal.SIGTERM)}
+                  for sig in STOP_SIGNALS}
     except ValueError:  # not the main thread: no handlers to swap
         yield
         return

@@ -179,23 +179,24 @@ def test_experiment_numbers_out_of_range_are_one_line_naming_the_flag(tmp_path, 
     assert not (tmp_path / "s").exists()
 
 
-def test_sweep_ctrl_c_stops_its_running_run_at_a_checkpoint_and_starts_no_other(tmp_path):
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM", "SIGHUP"])
+def test_sweep_stopped_by_a_signal_stops_its_running_run_at_a_checkpoint_and_starts_no_other(sig, tmp_path):
     argv = [sys.executable, str(HERE / "experiments.py"), "sweep", "--tasks", "reacher_easy", "--seeds", "0", "1",
             "--logdir", str(tmp_path), "--preset", "tiny", "--steps", "100000", "--threads", "1"]
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)  # SIGINT reaches the sweep alone, not its runs
+                            start_new_session=True)  # the signal reaches the sweep alone, not its runs
     first, second = tmp_path / "reacher_easy__c2rl__beta1.5__seed0", tmp_path / "reacher_easy__c2rl__beta1.5__seed1"
     try:
         deadline = time.time() + 120
         while not (first / "metrics.jsonl").exists() and time.time() < deadline:
             time.sleep(0.2)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(getattr(signal, sig))
         _, err = proc.communicate(timeout=120)
     finally:  # a sweep that did not stop takes its runs with it
         if proc.poll() is None:
             subprocess.run(["pkill", "-KILL", "-f", str(tmp_path)])
     assert proc.returncode == 130 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    assert "1 running run(s) stopped" in err
+    assert f"sweep interrupted by {sig}: 1 running run(s) stopped" in err
     assert experiments.run_status(first) == "interrupted" and not second.exists()
     assert "c2rl: interrupted by SIGINT" in (tmp_path / "logs" / f"{first.name}.log").read_text()
 

@@ -245,7 +245,8 @@ def test_a_console_closed_by_its_reader_stops_the_run_at_its_checkpoint_naming_t
     assert c2rl.load_checkpoint(run)["counters"]["env_steps"] == 0  # its checkpoint: --resume goes on from it
 
 
-def test_run_sigterm_writes_a_checkpoint_and_the_run_resumes(tmp_path):
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])  # kill PID; a closed terminal or ssh session
+def test_run_sigterm_writes_a_checkpoint_and_the_run_resumes(sig, tmp_path):
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--steps", "3000",
                              "--threads", "1", "--logdir", str(run)], stdout=subprocess.DEVNULL,
@@ -260,10 +261,11 @@ def test_run_sigterm_writes_a_checkpoint_and_the_run_resumes(tmp_path):
                                           any("loss_sscl" in r for r in read_metrics(run))):
         time.sleep(0.05)
     sent = checkpointed_steps()
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(getattr(signal, sig))
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "SIGTERM" in err and "Traceback" not in err, (
-        f"exit {proc.returncode}, SIGTERM sent at checkpoint {sent}; stderr ends: {err[-1500:]}")
+    assert proc.returncode == 130 and f"interrupted by {sig}" in err and f"--resume {run}" in err, (
+        f"exit {proc.returncode}, {sig} sent at checkpoint {sent}; stderr ends: {err[-1500:]}")
+    assert "Traceback" not in err
     steps = c2rl.load_checkpoint(run)["counters"]["env_steps"]
     assert steps > 0
     assert c2rl.main(["--resume", str(run), "--threads", "1", "--steps", str(steps + 200)]) == 0
