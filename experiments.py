@@ -66,6 +66,8 @@ def read_run(run_dir: Path, metrics=()) -> dict:
     config_path, metrics_path = run_dir / "config.json", run_dir / "metrics.jsonl"
     if not config_path.exists() or not metrics_path.exists():
         raise ValueError(f"{run_dir} is not a c2rl run directory (no config.json / metrics.jsonl)")
+    for path in (config_path, metrics_path):  # a FIFO would block the read
+        rundir.check_regular(path, str(run_dir))
     try:
         config = json.loads(config_path.read_text())
         config["task"], config["method"]
@@ -466,6 +468,7 @@ def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, see
         raise ValueError(f"{run_dir}: analyze needs at least two stored episodes")
     episodes = []
     for _, path in files:
+        rundir.check_regular(path, str(run_dir))
         try:
             with np.load(path) as ep:
                 episodes.append({k: ep[k] for k in ("obs", "action", "reward")})

@@ -27,6 +27,7 @@ import os
 import platform
 import re
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -177,6 +178,26 @@ def say(text: str, file=None):
 
 # --- files written whole, episodes, the checkpoint file ---------------------------------------
 
+def not_a_file(path: Path) -> str:
+    """What `path` is where it exists and is not a regular file ("a FIFO (named pipe)", "a
+    directory", ...), "" otherwise: opening a FIFO or a device blocks or never ends, so every file
+    a run reads is checked first. A symbolic link is what it points to."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return ""
+    kinds = ((stat.S_ISREG, ""), (stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+             (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+             (stat.S_ISBLK, "a block device"))
+    return next((kind for test, kind in kinds if test(mode)), "not a regular file")
+
+
+def check_regular(path: Path, where: str):
+    """BadInput naming what `path` is when it exists and is not a regular file."""
+    if kind := not_a_file(path):
+        raise BadInput(f"{where}: {path} is {kind}, not a regular file; move it aside")
+
+
 def prove_writable(directory: Path):
     """Create and remove a 4 KiB file in `directory`, OSError if it cannot take one: bytes, not an
     empty file, so a full disk fails this too; the file is gone however it ends."""
@@ -208,6 +229,24 @@ def save_episode(directory: Path, index: int, episode: dict):
     atomic_write(directory / name, write)
 
 
+def episode_mismatch(episode: dict, frame=None, action_dim=None) -> str:
+    """Why a stored episode is not one this run wrote ("" when it is): uint8 frames [L, *frame],
+    float32 actions [L, action_dim], float32 rewards [L], L >= 2 (frame, action_dim: None, unchecked)."""
+    obs, action, reward = episode["obs"], episode["action"], episode["reward"]
+    L = len(reward)
+    shape = lambda a: "x".join(map(str, a.shape))
+    if obs.dtype != np.uint8 or obs.ndim != 4 or (frame is not None and obs.shape[1:] != tuple(frame)):
+        want = "x".join(map(str, frame)) if frame is not None else "HxWx3"
+        return f"frames {shape(obs)} {obs.dtype}, the run's are Lx{want} uint8"
+    if action.ndim != 2 or (action_dim is not None and action.shape[1] != action_dim):
+        return f"actions {shape(action)}, the run's have {action_dim} dimensions"
+    if reward.ndim != 1 or L < 2 or len(obs) != L or len(action) != L:
+        return f"frames, actions and rewards of {len(obs)}, {len(action)} and {L} steps"
+    if not (np.issubdtype(action.dtype, np.floating) and np.issubdtype(reward.dtype, np.floating)):
+        return f"actions {action.dtype} and rewards {reward.dtype}, not floats"
+    return ""
+
+
 EPISODE_NAME = re.compile(r"(\d{6,})-(\d+)\.npz")  # save_episode's {index:06d}-{steps}.npz
 
 
@@ -228,6 +267,7 @@ def read_checkpoint(run_dir: Path, prefix: str = "--resume ", settings=None) -> 
         has_config = (Path(run_dir) / "config.json").exists()
         what = "no checkpoint" if has_config else "not a c2rl run directory"
         raise BadInput(f"{where}: {what} (no {path})")
+    check_regular(path, where)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
         ckpt["config"], ckpt["agent"], ckpt["counters"]
@@ -292,6 +332,8 @@ def held_pid(lock_file, wait_s: float = 2.0) -> str:
 def lock_holder(path: Path) -> int | None:
     """The PID holding a run directory's lock (0 where it never wrote one), or None when no process
     holds it (read-only: a directory without a lock file is left without one)."""
+    if not_a_file(Path(path) / LOCK):  # a FIFO would block the open: RunDir names what it is
+        return None
     try:
         import fcntl
         with open(Path(path) / LOCK) as f:
@@ -306,7 +348,8 @@ def lock_holder(path: Path) -> int | None:
 
 
 def _holds_files(path: Path) -> bool:
-    return path.exists() and (not path.is_dir() or any(p.is_file() and p.name != LOCK
+    """Whether `path` holds anything but sub-directories and a lock (a FIFO counts)."""
+    return path.exists() and (not path.is_dir() or any(not p.is_dir() and p.name != LOCK
                                                        for p in path.rglob("*")))
 
 
@@ -393,12 +436,16 @@ class RunDir:
         `record` is what the checkpoint keeps for the directory beside the run's counters: the
         run's id, the bytes, rows and last row of metrics.jsonl it covers, the wall time, whether
         it finished."""
-        self.load_checkpoint = load_checkpoint
+        self.load_checkpoint, self.cfg = load_checkpoint, cfg
         self.path = Path(where.resume or where.logdir or default_logdir(cfg))
         self.episodes, self.metrics = self.path / "episodes", self.path / "metrics.jsonl"
         self.resume, self.where, self.lock = bool(where.resume), where, None
+        self.newline_lost = False
         self.record = {"run_id": os.urandom(8).hex(), "metrics_bytes": 0, "metrics_rows": 0,
                        "metrics_last": "", "wall_s": 0.0, "finished": False}
+        self.flag = f"{'--resume' if self.resume else '--logdir'} {self.path}"
+        if self.path.is_dir():
+            check_regular(self.path / LOCK, self.flag)
         if self.path.is_dir() and (pid := lock_holder(self.path)) is not None:
             raise in_use(self.path, pid)
         self.ckpt = None
@@ -483,17 +530,17 @@ class RunDir:
             why = (e.strerror or type(e).__name__) + (f": {e.filename}" if e.filename else "")
             raise WriteFailed(f"--logdir {self.path} is not writable ({why})") from None
 
-    IDENTITY = ("task", "seed", "method", "background", "beta")
-
     def check_identity(self):
-        """The checkpoint must be this directory's own: its run id is run.json's, and its task, seed,
-        method, background and β are config.json's (either file may be absent; a checkpoint from
-        before run ids carries none)."""
+        """The checkpoint must be this directory's own: its run id is run.json's, and every setting
+        but RESUMABLE_CHANGES is config.json's, so a checkpoint of another architecture or run is
+        refused (either file may be absent; a checkpoint from before run ids carries none)."""
         ckpt, where = self.ckpt, f"--resume {self.path}"
-        for name in ("config.json", "run.json", "run.json.tmp", "config.json.tmp", "metrics.jsonl"):
+        for name in ("config.json", "run.json", "run.json.tmp", "config.json.tmp", "metrics.jsonl",
+                     "metrics.after_checkpoint.jsonl"):
             if (self.path / name).is_dir():  # each is written as a file on resume: found now, not after
                 raise BadInput(f"{where}: {self.path / name} is a directory, not a file; move it "
                                  f"aside to resume")
+            check_regular(self.path / name, where)  # a FIFO would block the resume's read
         for name in ("episodes", "checkpoints", "videos"):
             if (self.path / name).exists() and not (self.path / name).is_dir():
                 raise BadInput(f"{where} is not writable: {self.path / name} is a file, not a "
@@ -518,8 +565,8 @@ class RunDir:
             config = config if isinstance(config, dict) else {}
         except (OSError, ValueError):
             config = {}
-        clash = [f"{k} {ckpt['config'].get(k)!r} (config.json: {config[k]!r})" for k in self.IDENTITY
-                 if k in config and config[k] != ckpt["config"].get(k)]
+        clash = [f"{k} {ckpt['config'].get(k)!r} (config.json: {config[k]!r})" for k in config
+                 if k in ckpt["config"] and k not in RESUMABLE_CHANGES and config[k] != ckpt["config"][k]]
         if clash:
             raise BadInput(f"{where}: checkpoints/latest.pt is another run's: {', '.join(clash)}; "
                              f"nothing was changed")
@@ -538,7 +585,13 @@ class RunDir:
                              f"the {counters['metrics_bytes']} its checkpoint covers (rows were "
                              f"lost); --allow-short-metrics continues from the rows that are left")
         data = self.metrics.read_bytes() if size else b""
-        counters["metrics_bytes"] = data.rfind(b"\n") + 1  # whole rows only
+        whole = data.rfind(b"\n") + 1
+        last = data[whole:].decode("utf-8", "replace")
+        if (last and len(data) + 1 == counters["metrics_bytes"] and last == counters["metrics_last"]
+                and not covered_rows(data + b"\n", counters)[1]):
+            self.newline_lost = True  # the checkpoint's last row, whole but for its newline: kept
+            return
+        counters["metrics_bytes"] = whole  # whole rows only
 
     def check_covered_rows(self, counters: dict):
         """The rows the checkpoint covers must be the rows it wrote (covered_rows), so a hand edit
@@ -556,6 +609,9 @@ class RunDir:
         *.after_checkpoint, out of the run. The rows are copied (flushed and fsynced) before
         metrics.jsonl is cut, so no stop and no full disk can lose them."""
         size = self.record["metrics_bytes"]
+        if self.newline_lost:  # given back, now that the resume has all it needs
+            with open(self.metrics, "ab") as f:
+                f.write(b"\n")
         if self.metrics.exists() and self.metrics.stat().st_size > size:
             with open(self.metrics, "rb") as f:
                 f.seek(size)
@@ -586,7 +642,8 @@ class RunDir:
         all that the resume needs in hand, what was written after the checkpoint set aside -> the
         stored episodes, for the replay."""
         self.check_metrics()
-        stored = self.stored_episodes(episodes)
+        size = self.cfg.image_size
+        stored = self.stored_episodes(episodes, (size, size, 3), self.ckpt.get("action_dim"))
         self.prepare()
         self.set_aside_after(episodes)
         self.record["finished"] = False
@@ -601,18 +658,26 @@ class RunDir:
             raise WriteFailed(f"cannot write to {self.path} ({e.strerror or type(e).__name__}); "
                               f"continue with --resume {self.path}") from None
 
-    def stored_episodes(self, count: int) -> list[dict]:
+    def stored_episodes(self, count: int, frame=None, action_dim=None) -> list[dict]:
         """The episodes 0..count-1 the checkpoint's replay held, all read before anything is
-        changed; --allow-missing-episodes goes on without the missing and the unreadable ones."""
+        changed, each checked to be what this run stores (uint8 frames of shape `frame`, actions
+        [L, action_dim], rewards [L], L >= 2); --allow-missing-episodes goes on without the missing
+        and the unreadable ones."""
         files = dict(episode_files(self.episodes))
         episodes, missing, unreadable = [], [i for i in range(count) if i not in files], []
         for index in range(count):
             if index in files:
                 try:
+                    if kind := not_a_file(files[index]):
+                        raise ValueError(f"{kind}, not a regular file")
                     with np.load(files[index]) as ep:
-                        episodes.append({k: ep[k] for k in ("obs", "action", "reward")})
+                        episode = {k: ep[k] for k in ("obs", "action", "reward")}
+                    if why := episode_mismatch(episode, frame, action_dim):
+                        raise ValueError(why)
+                    episodes.append(episode)
                 except Exception as e:
-                    unreadable.append(f"{files[index].name} ({type(e).__name__})")
+                    why = str(e).splitlines()[0] if isinstance(e, ValueError) and str(e) else ""
+                    unreadable.append(f"{files[index].name} ({why or type(e).__name__})")
         if (missing or unreadable) and not self.where.allow_missing_episodes:
             what = [f"{len(missing)} of the checkpoint's {count} episodes are missing from "
                     f"{self.episodes} (first: {missing[0]:06d})"] if missing else []

@@ -609,6 +609,62 @@ def test_run_resume_with_a_corrupt_episode_exits_2_before_changing_anything(inte
     assert dir_snapshot(interrupted_run) == before
 
 
+@pytest.fixture
+def no_hang():
+    """A test that blocks for 60 s fails (SIGALRM raises) instead of hanging the suite."""
+    class Blocked(Exception):  # not an OSError, which the code under test may catch
+        pass
+
+    def alarm(signum, frame):
+        raise Blocked("blocked for 60 s")
+    previous = signal.signal(signal.SIGALRM, alarm)
+    signal.alarm(60)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, previous)
+
+
+@pytest.mark.parametrize("name", [".lock", "checkpoints/latest.pt", "metrics.jsonl", "config.json", "run.json",
+                                  "episode"])
+def test_a_fifo_in_place_of_a_run_file_is_named_and_nothing_blocks(name, interrupted_run, capsys, no_hang):
+    path = rundir.episode_files(interrupted_run / "episodes")[0][1] if name == "episode" else interrupted_run / name
+    path.unlink()
+    os.mkfifo(path)
+    before = dir_snapshot(interrupted_run)
+    main_fails(["--resume", interrupted_run], capsys, "a FIFO (named pipe), not a regular file")
+    assert dir_snapshot(interrupted_run) == before and path.is_fifo()
+    assert experiments.run_status(interrupted_run) in ("new", "interrupted")  # read without blocking
+    if name in ("metrics.jsonl", "config.json"):
+        with pytest.raises(ValueError, match="FIFO"):
+            experiments.read_run(interrupted_run)
+
+
+def test_a_fifo_in_a_new_run_directory_is_never_opened(tmp_path, capsys, no_hang):
+    for name in (rundir.LOCK, "metrics.jsonl"):
+        d = tmp_path / name.strip(".")
+        d.mkdir()
+        os.mkfifo(d / name)
+        main_fails(["--preset", "tiny", "--logdir", d], capsys,
+                   "is a FIFO (named pipe), not a regular file" if name == rundir.LOCK else "is not empty")
+        assert [p.name for p in d.iterdir()] == [name]
+
+
+@pytest.mark.parametrize("change", ["frames", "actions", "dtype", "lengths"])
+def test_an_episode_of_another_shape_or_dtype_is_refused_before_anything_changes(change, interrupted_run, capsys):
+    path = rundir.episode_files(interrupted_run / "episodes")[0][1]
+    with np.load(path) as z:
+        ep = {k: z[k] for k in z.files}
+    ep = {"frames": lambda: {**ep, "obs": ep["obs"][:, :32, :32]},
+          "actions": lambda: {**ep, "action": np.concatenate([ep["action"], ep["action"]], 1)},
+          "dtype": lambda: {**ep, "obs": ep["obs"].astype(np.float32)},
+          "lengths": lambda: {**ep, "reward": ep["reward"][:-1]}}[change]()
+    with open(path, "wb") as f:
+        np.savez_compressed(f, **ep)
+    before = dir_snapshot(interrupted_run)
+    main_fails(["--resume", interrupted_run], capsys, f"episode {path.name} (")
+    assert dir_snapshot(interrupted_run) == before
+
+
 def test_run_resume_with_missing_episodes_exits_2_unless_allowed(interrupted_run, capsys):
     rundir.episode_files(interrupted_run / "episodes")[1][1].unlink()
     before = dir_snapshot(interrupted_run)
@@ -637,6 +693,27 @@ def test_run_metrics_shorter_than_the_checkpoint_says_exit_2_unless_allowed(inte
     assert rows[-1]["env_steps"] == INTERRUPT_RUN["steps"] and "eval_return" in rows[-1]
     aside = (interrupted_run / "metrics.after_checkpoint.jsonl").read_bytes()
     assert before[metrics][before[metrics].rfind(b"\n") + 1:] in aside  # the partial row, set aside
+
+
+def test_allow_short_metrics_keeps_a_checkpointed_row_that_lost_only_its_newline(interrupted_run, capsys,
+                                                                                   uninterrupted):
+    metrics = interrupted_run / "metrics.jsonl"
+    covered = c2rl.load_checkpoint(interrupted_run)["counters"]["metrics_bytes"]
+    with open(metrics, "r+b") as f:
+        f.truncate(covered - 1)  # every covered row whole, the last one's newline lost
+    main_fails(["--resume", interrupted_run], capsys, "fewer than")
+    assert c2rl.main(["--resume", str(interrupted_run), "--allow-short-metrics"]) == 0
+    assert rows_without_wall(interrupted_run) == uninterrupted  # no whole row moved aside, none written twice
+    assert not (interrupted_run / "metrics.after_checkpoint.jsonl").exists()
+
+
+def test_a_checkpoint_of_another_architecture_with_this_runs_identity_is_refused(interrupted_run, capsys):
+    config = json.loads((interrupted_run / "config.json").read_text())
+    (interrupted_run / "config.json").write_text(json.dumps({**config, "deter_size": 2 * config["deter_size"]}))
+    before = dir_snapshot(interrupted_run)  # what config.json says differs from the checkpoint in one size
+    main_fails(["--resume", interrupted_run], capsys, f"deter_size {config['deter_size']} (config.json: "
+                                                      f"{2 * config['deter_size']})")
+    assert dir_snapshot(interrupted_run) == before
 
 
 def test_run_resume_keeps_the_rows_it_sets_aside_when_it_cannot_write_them(interrupted_run, capsys):
