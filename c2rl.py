@@ -188,7 +188,11 @@ def task_parts(task: str) -> tuple[str, str]:
 
 
 def all_tasks():
-    from dm_control import suite
+    try:
+        from dm_control import suite
+    except RuntimeError:  # dm_control refuses a MUJOCO_GL it does not know, on import
+        raise BadInput(f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} is not a renderer dm_control "
+                       f"knows; use egl (headless, the default), osmesa or glfw") from None
     return suite.ALL_TASKS
 
 
@@ -705,8 +709,7 @@ def plan_action(agent: Agent, deter, stoch, action, cfg: Config, noise: dict | N
 
 @functools.lru_cache(maxsize=None)
 def cpu_has_bf16_units() -> bool:
-    """AMX or AVX-512 BF16 in /proc/cpuinfo's flags (`cpu_identity`); elsewhere torch emulates
-    bf16, many times slower."""
+    """AMX or AVX-512 BF16 in the CPU's flags; elsewhere torch emulates bf16, many times slower."""
     flags = cpu_identity()["cpu_flags"]
     return flags["amx_bf16"] or flags["avx512_bf16"]
 
@@ -1059,8 +1062,7 @@ def evaluation_episodes(agent: Agent, envs: list[DMCEnv], noise: dict, device) -
 # --- the training loop ----------------------------------------------------------------------------
 
 class Intervals:
-    """A schedule of `every`-step intervals; due(step) says how many are due: 1 at the first call,
-    then one per interval passed since."""
+    """A schedule of `every`-step intervals: due(step) is 1 at the first call, then the number passed."""
 
     def __init__(self, every: int):
         self.every, self.last = every, None
@@ -1105,8 +1107,7 @@ class Run:
 
 
 def fork_rng(device: torch.device, enabled: bool = True):
-    """torch's generators (CPU, and the GPU's on CUDA) forked: what runs inside draws from a copy
-    and leaves the run's own random stream where it was."""
+    """torch's generators (CPU, GPU) forked: what runs inside leaves the run's own stream as it was."""
     return torch.random.fork_rng(devices=[device] if device.type == "cuda" else [], enabled=enabled)
 
 

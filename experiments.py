@@ -124,20 +124,42 @@ def mean_std_curve(runs: list[dict], metric: str = "eval_return") -> tuple[np.nd
 
 
 def check_out(out, flag: str = "--out") -> Path:
-    """An output file must be one this process can write, proved before any work starts by
-    creating (and removing) a file beside it: ValueError with one line if its directory is
-    missing, it is a directory, or the directory refuses a new file (read-only, full, /proc)."""
+    """An output file must be one this process can write, outside every run directory, proved
+    before any work starts by creating (and removing) a file beside it: ValueError with one line if
+    its directory is missing, it is a directory, it lies in a run directory (run.json or a
+    checkpoint there), or the directory refuses a new file (read-only, full, /proc)."""
     path = Path(out)
     parent = path.resolve().parent
     if not parent.is_dir():
         raise ValueError(f"{flag} {out}: the directory {parent} does not exist")
     if path.is_dir():
         raise ValueError(f"{flag} {out} is a directory, not a file; give a file name")
+    if (run := rundir.run_directory_of(path)) is not None:
+        raise ValueError(f"{flag} {out} lies in the run directory {run}, whose files no tool writes; "
+                         f"give a path outside it")
     try:
         rundir.prove_writable(parent)
     except OSError as e:
         raise ValueError(f"{flag} {out} cannot be written ({e.strerror or type(e).__name__})") from None
     return path
+
+
+OUTPUT_KINDS = {"png": ("a PNG", lambda head: head.startswith(b"\x89PNG\r\n\x1a\n")),
+                "summary": ("a summary", lambda head: not head.strip() or head.lstrip().startswith(b"|"))}
+
+
+def check_kind(out, flag: str, kind: str, overwrite: bool = False):
+    """An existing file at `out` is replaced only when it is this command's own kind of output (a
+    PNG; a summary's markdown tables), or with --overwrite: ValueError with one line otherwise."""
+    path = Path(out)
+    if overwrite or not path.is_file():
+        return
+    name, ours = OUTPUT_KINDS[kind]
+    with open(path, "rb") as f:
+        head = f.read(64)
+    if not ours(head):
+        raise ValueError(f"{flag} {out} exists and is not {name} this command writes; choose another "
+                         f"name, or add --overwrite to replace it")
 
 
 def save_figure(fig, out: Path):
@@ -174,6 +196,8 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
     """One panel per task, one curve per run_groups entry and metric (a line style each): mean ±
     std over seeds; with `random`, random actions on the same held-out episodes in grey."""
     check_out(out)
+    if names is None:  # a run given twice is one seed, not two
+        run_dirs = unique_runs(run_dirs)[0]
     groups = run_groups(run_dirs, names, metrics)
     import matplotlib
     matplotlib.use("Agg")
@@ -697,6 +721,8 @@ def check_root(root: Path):
         raise ValueError(f"--logdir {root} cannot be created ({e.strerror or type(e).__name__})") from None
     check_out(root / "logs" / "run.log", "--logdir")
     check_out(root / "summary.md", "--logdir")
+    check_kind(root / "summary.md", "--logdir", "summary")
+    check_kind(root / "curves.png", "--logdir", "png")
 
 
 HORIZON = 100_000  # a sweep of runs longer than this tabulates them at each multiple of it
@@ -850,6 +876,26 @@ def summary_table(run_dirs: list[Path]) -> str:
     return "\n".join(lines)
 
 
+def unique_runs(run_dirs: list[Path]) -> tuple[list[Path], list[str]]:
+    """Each run once: a directory given twice, or two copies of one run (the same run id in their
+    run.json), count as the first given -> (the runs, a line naming each left out)."""
+    kept, seen, notes = [], {}, []
+    for d in map(Path, run_dirs):
+        try:
+            run_id = json.loads((d / "run.json").read_text()).get("run_id") or None
+        except (OSError, ValueError, AttributeError):
+            run_id = None
+        keys = [("dir", d.resolve())] + ([("id", run_id)] if run_id else [])
+        first = next((seen[k] for k in keys if k in seen), None)
+        if first is not None:
+            why = "given twice" if d.resolve() == first.resolve() else f"a copy of it (run id {run_id})"
+            notes.append(f"{d}: counted once, as {first} ({why})")
+            continue
+        seen.update({k: d for k in keys})
+        kept.append(d)
+    return kept, notes
+
+
 def machine(run_dir: Path) -> str:
     """What a run ran on, from its run.json (one entry per start): the CPU models, threads and
     precisions of its starts, each value once, in order; "-" without a run.json."""
@@ -961,12 +1007,14 @@ def summary_text(run_dirs: list[Path], horizons=(), random: dict | None = None) 
     of `horizons` env steps, the table of runs, what each run did between the horizons
     (behaviour_table), and where the runs' recorded versions differ; with
     `random` (random_curves), the table of evidence beside random actions and the anchors first.
-    A table with no row yet (no finished run, no pair of methods) is left out."""
+    A table with no row yet (no finished run, no pair of methods) is left out. A run given twice
+    counts once (unique_runs), and the table says so."""
+    run_dirs, twice = unique_runs(run_dirs)
     parts = (evidence_table(run_dirs, random) if random is not None else "", summary_table(run_dirs),
              comparison_table(run_dirs), aggregate_table(run_dirs),
              horizon_table(run_dirs, horizons, random) if horizons else "", runs_table(run_dirs, random),
              behaviour_table(run_dirs, horizons, random), versions_note(run_dirs))
-    blocks = [b for part in parts for b in part.split("\n\n")]
+    blocks = [b for part in parts for b in part.split("\n\n")] + ["\n".join(twice)]
     return "\n\n".join(b for b in blocks if b.strip() and not is_empty_table(b))
 
 
@@ -1268,10 +1316,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "eval_return eval_return_train)")
     p.add_argument("--random", action="store_true",
                    help="also random actions on the runs' own held-out evaluation episodes (physics only, minutes)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out that is not this command's own kind of file")
     p = sub.add_parser("analyze", help="Eq. 15 similarities of a run's latent states")
     p.add_argument("run", help="run directory")
-    p.add_argument("--out", default=None, help="histogram PNG (default: RUN/similarity.png)")
+    p.add_argument("--out", default=None, help="histogram PNG (default: similarity_RUNNAME.png here)")
     p.add_argument("--episodes", type=int, default=100, help="most recent stored episodes to encode")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out that is not this command's own kind of file")
     p = sub.add_parser("similarity", help="offline Fig. 5a: C2RL vs CVRL world models on one dataset")
     p.add_argument("--task", default="walker_walk")
     p.add_argument("--episodes", type=int, default=20, help="random-policy episodes in the dataset")
@@ -1279,6 +1331,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", default="cpu", help="c2rl.py preset of the model and batch sizes")
     p.add_argument("--out", default="similarity.png", help="histogram PNG")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out that is not this command's own kind of file")
     p = sub.add_parser("baseline", help="a constant or random policy on a run's own evaluation episodes")
     p.add_argument("run", help="run directory (config.json and metrics.jsonl are enough)")
     p.add_argument("--action", nargs="+", type=float, default=None, metavar="A",
@@ -1296,6 +1350,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random", action="store_true",
                    help="also per task the score of random actions on the runs' own evaluation episodes (physics "
                         "only, minutes), beside the published 100k anchors")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out that is not this command's own kind of file")
     p = sub.add_parser("publish", help="copy runs' config.json, run.json and the metrics rows their checkpoints cover "
                                        "to ROOT/<run>/ (never episodes or checkpoints; a record is lengthened, "
                                        "never replaced)")
@@ -1323,10 +1379,18 @@ def main(argv=None) -> int:
     if passthrough and args.command != "sweep":
         parser.error(f"unrecognized arguments: {' '.join(passthrough)}")
     try:
+        outs = {"plot": [("out", "png")], "analyze": [("out", "png")], "similarity": [("out", "png")],
+                "summary": [("out", "summary"), ("profile", "png")]}.get(args.command, [])
+        if args.command == "analyze" and args.out is None:  # beside the others, never in the run
+            args.out = f"similarity_{Path(args.run).resolve().name}.png"
+        for name, kind in outs:  # an existing file of another kind is kept, unless --overwrite
+            if getattr(args, name) is not None:
+                check_out(getattr(args, name), f"--{name}")
+                check_kind(getattr(args, name), f"--{name}", kind, args.overwrite)
         if args.command == "plot":
             print(f"wrote {plot(args.runs, args.out, args.title, args.names, tuple(args.metric), args.random)}")
         elif args.command == "analyze":
-            out = Path(args.out) if args.out else Path(args.run) / "similarity.png"
+            out = Path(args.out)
             r = analyze(Path(args.run), out, args.episodes)
             print(f"{r['run']}: {r['episodes']} episodes, {r['bins']} bins; Eq. 15 cosine similarity")
             for kind in ("positive", "negative"):
@@ -1341,8 +1405,9 @@ def main(argv=None) -> int:
             profile = None if args.profile is None else check_out(args.profile, "--profile")
             if any(h < 1 for h in args.horizons):
                 raise ValueError("--horizons must be env steps >= 1")
-            dirs = [Path(d) for d in args.runs]
-            text = summary_text(dirs, args.horizons, random_curves(dirs) if args.random else None)
+            dirs = [Path(d) for d in args.runs]  # summary_text names a run given twice; the rest take it once
+            text = summary_text(dirs, args.horizons, random_curves(unique_runs(dirs)[0]) if args.random else None)
+            dirs = unique_runs(dirs)[0]
             print(text)
             if out is not None:
                 rundir.atomic_write(out, lambda tmp: tmp.write_text(text + "\n"))

@@ -198,6 +198,15 @@ def check_regular(path: Path, where: str):
         raise BadInput(f"{where}: {path} is {kind}, not a regular file; move it aside")
 
 
+def run_directory_of(path: Path) -> Path | None:
+    """The run directory (one that holds run.json or a checkpoint) that `path` would be written
+    in, or None: no tool writes its output among a run's own files."""
+    for d in [Path(path).resolve().parent, *Path(path).resolve().parent.parents]:
+        if (d / "run.json").exists() or (d / "checkpoints" / "latest.pt").exists():
+            return d
+    return None
+
+
 def prove_writable(directory: Path):
     """Create and remove a 4 KiB file in `directory`, OSError if it cannot take one: bytes, not an
     empty file, so a full disk fails this too; the file is gone however it ends."""

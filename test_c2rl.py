@@ -1383,6 +1383,15 @@ def test_config_of_the_wrong_type_is_one_line_naming_the_flag():
     c2rl.validate(config("tiny", beta=2))  # an int where a float is asked for is a float
 
 
+def test_a_renderer_dm_control_does_not_know_is_one_line_and_writes_no_run(tmp_path):
+    r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--preset", "tiny", "--logdir", str(tmp_path / "run")],
+                       capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": "nosuch"}, timeout=300)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "c2rl.py: error: MUJOCO_GL='nosuch' is not a renderer dm_control knows; use egl (headless, the default), "
+        "osmesa or glfw (see --help)"], r.stderr
+    assert not (tmp_path / "run").exists()
+
+
 def test_cli_unknown_task_names_valid_tasks_without_traceback():
     r = subprocess.run([sys.executable, str(HERE / "c2rl.py"), "--task", "nonexistent"], capture_output=True, text=True)
     assert r.returncode == 2

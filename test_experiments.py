@@ -4,6 +4,7 @@ sweeps) and bench_c2rl.py."""
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -63,6 +64,57 @@ def write_run(d: Path, config: dict, rows: list, tail: str = ""):
     d.mkdir(parents=True)
     (d / "config.json").write_text(json.dumps(config))
     (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + tail)
+
+
+def finished_runs(root: Path, seeds=(0, 1)) -> list[Path]:
+    """Tiny finished records with run.json and a checkpoint file, as run directories hold them."""
+    dirs = []
+    for seed in seeds:
+        d = root / f"run{seed}"
+        write_run(d, {"task": "reacher_easy", "method": "c2rl", "beta": 1.5, "seed": seed, "steps": 100},
+                  [{"env_steps": s, "eval_return": 10.0 + seed} for s in (0, 50, 100)])
+        (d / "run.json").write_text(json.dumps({"run_id": f"id{seed}", "runs": []}))
+        for name in ("checkpoints/latest.pt", "episodes/000000-50.npz"):
+            (d / name).parent.mkdir()
+            (d / name).write_bytes(b"the run's own")
+        dirs.append(d)
+    return dirs
+
+
+def test_no_command_writes_over_a_runs_own_files_or_a_file_of_another_kind(tmp_path, capsys):
+    run, other = finished_runs(tmp_path)
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    for argv in (["summary", run, "--out", run / "metrics.jsonl"], ["plot", run, "--out", run / "checkpoints" / "latest.pt"],
+                 ["plot", run, "--out", run / "config.json"], ["summary", run, other, "--profile", run / "new.png"],
+                 ["analyze", run, "--out", run / "episodes" / "000000-50.npz"],
+                 ["similarity", "--out", run / "episodes" / "x.png", "--episodes", "2", "--updates", "1"]):
+        assert experiments.main([str(a) for a in argv]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert f"lies in the run directory {run}" in err and len(err.splitlines()) == 1, err
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    for argv in (["plot", run, "--out", notes], ["summary", run, "--out", notes]):
+        assert experiments.main([str(a) for a in argv]) == 2
+        assert "exists and is not" in capsys.readouterr().err and notes.read_text() == "mine"
+    assert experiments.main(["plot", str(run), "--out", str(notes), "--overwrite"]) == 0  # said so: replaced
+    assert notes.read_bytes()[:4] == b"\x89PNG"
+    assert experiments.main(["plot", str(run), "--out", str(notes)]) == 0  # its own kind: replaced
+    summary = tmp_path / "summary.md"
+    assert experiments.main(["summary", str(run), "--out", str(summary)]) == 0
+    assert experiments.main(["summary", str(run), str(other), "--out", str(summary)]) == 0  # replaces its own
+
+
+def test_a_run_given_twice_or_copied_counts_once_and_is_named(tmp_path, capsys):
+    run, other = finished_runs(tmp_path)
+    copy = Path(shutil.copytree(run, tmp_path / "copy"))  # one run id: the same run
+    text = experiments.summary_text([run, run, copy, other])
+    row = [line for line in text.splitlines() if line.startswith("| reacher_easy | standard | c2rl")][0]
+    assert "| 2 |" in row and "10.5 ± 0.5" in row  # two seeds, not four
+    assert f"{run}: counted once, as {run} (given twice)" in text
+    assert f"{copy}: counted once, as {run} (a copy of it (run id id0))" in text
+    assert experiments.main(["summary", str(run), str(run)]) == 0
+    assert "given twice" in capsys.readouterr().out
 
 
 def test_experiments_bad_files_and_arguments_are_one_line_naming_the_file(tmp_path, capsys):

@@ -213,6 +213,21 @@ def test_natural_uses_cvrls_file_names_for_the_two_splits(tmp_path):
     assert natural_bg.load_source(tmp_path, 64, "test", quiet=True).videos[0].max() == 200
 
 
+def test_the_preview_checks_its_out_before_any_frame_is_rendered(tmp_path, capsys):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "latest.pt").write_bytes(b"the run's own")
+    notes = tmp_path / "notes.png"
+    notes.write_text("mine")
+    for out, message in ((tmp_path / "x.xyz", "an image is written by its extension"),
+                         (run / "strip.png", f"lies in the run directory {run}"),
+                         (notes, "exists and is not a PNG")):
+        assert natural_bg.main(["--out", str(out), "--steps", "1"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, err
+    assert notes.read_text() == "mine" and not (run / "strip.png").exists() and not (tmp_path / "x.xyz").exists()
+
+
 class WritesAFile:
     """A pickle that, loaded with pickle.load, writes a file: what a hostile video folder holds."""
 
