@@ -8,17 +8,10 @@ reconstruction, from reward likelihood, a KL term and two contrastive losses:
     DSCL  multi-positive InfoNCE over the whole batch, positives = equal
           discretized limited return                                       (Eq. 5, 9, 10)
 
-Equation -> function (the tests carry the same numbers: test_eq10_..., test_eq12_...):
-    Eq. 1        RSSM.deter_step / prior / posterior / obs_step / observe, WorldModel.reward
-    Eq. 4, 9     sscl_loss on sequence_logits      (SSCL, compatibility f_θ1, CVRL's layers)
-    Eq. 5, 9     dscl_loss on batch_logits         (DSCL, compatibility f_θ2); cvrl_loss (CVRL)
-    Eq. 9        world_model_loss, kl_normal       (the whole world-model objective)
-    Eq. 10       limited_returns, discretize_returns, ReturnRange (R_min / R_max)
-    Eq. 11       Actor
-    Eq. 12       lambda_return, imagined_returns
-    Eq. 13, 14   imagine, behaviour_loss, behaviour_gradients, update
-    Sec. 3 (MPC) plan_action                       (CVRL's one gradient step on the first action)
-    Eq. 15       experiments.py (cosine similarity of latent pairs)
+Equations: Eq. 1 RSSM; Eq. 4, 9 sscl_loss; Eq. 5, 9 dscl_loss (cvrl_loss: CVRL); Eq. 9
+world_model_loss; Eq. 10 limited_returns, discretize_returns, ReturnRange; Eq. 11 Actor; Eq. 12
+lambda_return; Eq. 13-14 imagine, behaviour_loss, update; Sec. 3 plan_action (CVRL's MPC); Eq. 15
+in experiments.py. README.md maps each to its tests (test_eq10_..., test_eq12_..., in order).
 
 Where the paper is ambiguous this file follows CVRL's and Dreamer v1's code; each reading is
 stated in a line beside its code, listed in README.md (How to read the code) and pinned by a test.
@@ -58,10 +51,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from rundir import (RUN_DIR_FLAGS, SIGNALS_RECEIVED, STOP_SIGNALS, BadInput, Bookkeeping,
-                    Interrupted, NonFiniteLoss, RunDir, RunDirFlags, WriteFailed, check_finite,
-                    cpu_cores, cpu_identity, flag, interruptible, provenance, read_checkpoint,
-                    resumed_settings, say, signals_held, threads_warning)
+from rundir import (RUN_DIR_FLAGS, SIGNALS_RECEIVED, STOP_SIGNALS, BadInput, Interrupted,
+                    NonFiniteLoss, RunDirFlags, WriteFailed, check_finite, cpu_cores, cpu_identity,
+                    flag, interruptible, memory_available, open_run_dir, read_checkpoint,
+                    resumed_settings, say, signals_held)
 
 
 # --- config ---------------------------------------------------------------------------------------
@@ -1213,12 +1206,44 @@ def load_backgrounds(cfg: Config, quiet: bool = False) -> dict:
         raise BadInput(str(e)) from None
 
 
+SIZES = ("cnn_depth", "deter_size", "stoch_size", "hidden_size", "reward_size", "compat_size",
+         "compat_obs_size", "actor_size", "value_size", "batch_size", "seq_len", "horizon")
+
+
+def update_bytes(cfg: Config, action_dim: int = 6) -> int:
+    """A lower bound on one update's memory, from the sizes alone: the weights with their gradients
+    and Adam's moments (counted on the meta device: nothing is allocated), and fp32 activations kept
+    for the backward: the encoder's over T·B = N frames, the [N, N] scores, the imagined layers."""
+    with torch.device("meta"):
+        weights = sum(p.numel() for p in Agent(cfg, action_dim).parameters())
+    N = cfg.batch_size * cfg.seq_len
+    widths = (4 * cfg.actor_size + 3 * cfg.value_size + 2 * cfg.reward_size + cfg.hidden_size
+              + 3 * cfg.deter_size + 2 * cfg.stoch_size)
+    return 4 * (4 * weights + 2 * (N * (1529 * cfg.cnn_depth + 3 * N) + cfg.horizon * N * widths))
+
+
+def check_fits(cfg: Config, available: int | None):
+    """BadInput before anything is built when one update cannot fit in `available` bytes, naming
+    the size whose paper value would shrink it most."""
+    need = update_bytes(cfg)
+    if available is None or need <= available:
+        return
+    paper = Config()
+    shrunk = lambda k: update_bytes(dataclasses.replace(cfg, **{k: min(getattr(cfg, k), getattr(paper, k))}))
+    worst = min(SIZES, key=shrunk)
+    raise BadInput(f"out of memory: one update needs at least {need / 2 ** 30:.1f} GiB, more than the "
+                   f"{available / 2 ** 30:.1f} GiB this machine has free, most of it for "
+                   f"{flag(worst)} {getattr(cfg, worst)}; a smaller {flag(worst)} fits")
+
+
 def make_run(cfg: Config, quiet: bool = False) -> Run:
-    """The run cfg asks for, before anything is learned: validated, on its device at the precision
-    that resolves to (run.cfg records it), seeded, on cfg.threads threads (0: one per core), with
-    its background videos."""
+    """The run cfg asks for, before anything is learned: validated, checked to fit in memory, on
+    its device at the precision that resolves to (run.cfg records it), seeded, on cfg.threads
+    threads (0: one per core), with its background videos."""
     validate(cfg)
     device = resolve_device(cfg.device)
+    check_fits(cfg, torch.cuda.get_device_properties(device).total_memory if device.type == "cuda"
+               else memory_available())
     cfg = dataclasses.replace(cfg, precision=resolve_precision(cfg.precision, device)[0])
     keep_freed_memory()
     torch.set_num_threads(cfg.threads or cpu_cores())
@@ -1313,42 +1338,15 @@ def restore_checkpoint(run: Run, ckpt: dict):
 
 
 def open_book(asked: Config, run: Run, where: RunDirFlags, quiet: bool, preset_note: str = ""):
-    """The run directory of `run` before its loop: checked (nothing written yet), its costs
-    measured, locked, then restored from its checkpoint on --resume (or given its first one), and
-    config.json and run.json written -> the Bookkeeping the loop reports to. A resumed run that
-    had already finished comes back with book.done set and its directory unchanged. `asked` is the
+    """The run directory of `run` before its loop (rundir.open_run_dir), told what only the algorithm
+    knows: how to read, make and restore a checkpoint and how to time an update. `asked` is the
     config train was given (its --precision, before make_run resolved it)."""
-    cfg, device = run.cfg, run.device
-    rundir = RunDir(cfg, where, load_checkpoint)  # checks only: a bad directory stays as it was
-    try:  # the lock is released however this ends (acquire() takes it below)
-        warning = "" if quiet or device.type != "cpu" else threads_warning(torch.get_num_threads())
-        update_s, step_s = measure_costs(run, cfg, device)
-        rundir.acquire()  # the first write: the lock file
-        book = Bookkeeping(run, rundir, quiet, checkpoint_state)
-        if rundir.ckpt is not None:
-            try:
-                restore_checkpoint(run, rundir.ckpt)
-            except (RuntimeError, KeyError, ValueError) as e:
-                raise BadInput(f"--resume {rundir.path}: the checkpoint does not fit this "
-                               f"version's model ({str(e).splitlines()[0][:120]})") from None
-            if rundir.record["finished"] and run.counters["env_steps"] >= cfg.steps:
-                rundir.release()
-                book.done = True
-                return book  # nothing to do, nothing changed
-            for ep in rundir.reopen(run.counters["episodes"]):
-                run.replay.add(ep)
-        else:
-            rundir.prepare()
-            rundir.checkpoint(checkpoint_state(run), None, 0.0)  # from now on, the directory resumes
-        rundir.write_records(dataclasses.asdict(cfg), run.counters["env_steps"],
-                             provenance(device, cfg.precision))
-        why_precision = resolve_precision(asked.precision, device)[1]
-        book.start(update_s, step_s, f"preset {cfg.preset}{preset_note} | precision "
-                                     f"{cfg.precision} ({why_precision})", warning)
-    except BaseException:
-        rundir.release()
-        raise
-    return book
+    cfg = run.cfg
+    why = resolve_precision(asked.precision, run.device)[1]
+    return open_run_dir(run, where, quiet, f"preset {cfg.preset}{preset_note} | precision "
+                                           f"{cfg.precision} ({why})",
+                        load_checkpoint=load_checkpoint, checkpoint_state=checkpoint_state,
+                        restore=restore_checkpoint, measure=lambda: measure_costs(run, cfg, run.device))
 
 
 # --- measured costs: an update and an acting step, timed (the ETA, and bench_c2rl.py) ------------
@@ -1462,6 +1460,7 @@ def parse_config(argv=None, flags: tuple | None = None) -> tuple[Config, RunDirF
 def main(argv=None) -> int:
     """The one way out: each stop is one line on stderr and its exit code (bad input and failed
     writes 2, a non-finite loss 3, a signal 130)."""
+    cfg = None
     with interruptible():
         try:
             flags = parse_flags(argv)
@@ -1477,8 +1476,9 @@ def main(argv=None) -> int:
             if not (isinstance(e, MemoryError) or "alloc" in text.lower()
                     or "out of memory" in text):
                 raise
-            say(f"c2rl: error: out of memory ({text[:160]}); a smaller --batch-size or "
-                f"--seq-len fits", sys.stderr)
+            sizes = ", ".join(f"{flag(k)} {getattr(cfg, k)}" for k in SIZES) if cfg else "?"
+            say(f"c2rl: error: out of memory ({text[:120]}) with {sizes}; smaller sizes fit",
+                sys.stderr)
             return 2
         except Interrupted as e:
             again = SIGNALS_RECEIVED[1:]

@@ -544,12 +544,13 @@ class RunDir:
         but RESUMABLE_CHANGES is config.json's, so a checkpoint of another architecture or run is
         refused (either file may be absent; a checkpoint from before run ids carries none)."""
         ckpt, where = self.ckpt, f"--resume {self.path}"
-        for name in ("config.json", "run.json", "run.json.tmp", "config.json.tmp", "metrics.jsonl",
-                     "metrics.after_checkpoint.jsonl"):
+        for name in ("config.json", "run.json", "run.json.tmp", "config.json.tmp", "metrics.jsonl"):
             if (self.path / name).is_dir():  # each is written as a file on resume: found now, not after
                 raise BadInput(f"{where}: {self.path / name} is a directory, not a file; move it "
                                  f"aside to resume")
             check_regular(self.path / name, where)  # a FIFO would block the resume's read
+        if not (self.path / "metrics.after_checkpoint.jsonl").is_dir():  # that, the write reports
+            check_regular(self.path / "metrics.after_checkpoint.jsonl", where)
         for name in ("episodes", "checkpoints", "videos"):
             if (self.path / name).exists() and not (self.path / name).is_dir():
                 raise BadInput(f"{where} is not writable: {self.path / name} is a file, not a "
@@ -785,6 +786,45 @@ def record_provenance(path: Path, env_steps: int, run_info: dict, run_id: str = 
 
 
 # --- the loop's bookkeeping: episodes, rows, checkpoints, console -----------------------------
+
+def open_run_dir(run, where, quiet: bool, what_ran: str, *, load_checkpoint, checkpoint_state,
+                 restore, measure) -> "Bookkeeping":
+    """The run directory of `run` (a c2rl.Run) before its loop: checked (nothing written yet), its
+    costs measured (measure() -> seconds per update and per acting step, before any state is
+    restored or saved), locked, then restored from its checkpoint on --resume (restore(run, ckpt))
+    or given its first one (checkpoint_state(run)), and config.json and run.json written -> the
+    Bookkeeping the loop reports to. A resumed run that had already finished comes back with
+    book.done set and its directory unchanged."""
+    cfg, device = run.cfg, run.device
+    rundir = RunDir(cfg, where, load_checkpoint)  # checks only: a bad directory stays as it was
+    try:  # the lock is released however this ends (acquire() takes it below)
+        warning = "" if quiet or device.type != "cpu" else threads_warning(torch.get_num_threads())
+        update_s, step_s = measure()
+        rundir.acquire()  # the first write: the lock file
+        book = Bookkeeping(run, rundir, quiet, checkpoint_state)
+        if rundir.ckpt is not None:
+            try:
+                restore(run, rundir.ckpt)
+            except (RuntimeError, KeyError, ValueError) as e:
+                raise BadInput(f"--resume {rundir.path}: the checkpoint does not fit this "
+                               f"version's model ({str(e).splitlines()[0][:120]})") from None
+            if rundir.record["finished"] and run.counters["env_steps"] >= cfg.steps:
+                rundir.release()
+                book.done = True
+                return book  # nothing to do, nothing changed
+            for ep in rundir.reopen(run.counters["episodes"]):
+                run.replay.add(ep)
+        else:
+            rundir.prepare()
+            rundir.checkpoint(checkpoint_state(run), None, 0.0)  # from now on, the directory resumes
+        rundir.write_records(dataclasses.asdict(cfg), run.counters["env_steps"],
+                             provenance(device, cfg.precision))
+        book.start(update_s, step_s, what_ran, warning)
+    except BaseException:
+        rundir.release()
+        raise
+    return book
+
 
 class Bookkeeping:
     """What the loop hands its results to: the run directory (episodes, checkpoints, videos),
@@ -1037,6 +1077,21 @@ def cpu_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+def memory_available() -> int | None:
+    """Bytes of memory free for a new allocation (/proc/meminfo's MemAvailable; the physical memory
+    where that cannot be read), None where neither can."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
 def busy_cores(sample_s: float = 0.3) -> float | None:
     """Cores kept busy by other processes: the machine's non-idle share of CPU time over
     `sample_s` seconds of this process sleeping (/proc/stat), times its core count; None where
@@ -1055,8 +1110,12 @@ def busy_cores(sample_s: float = 0.3) -> float | None:
 
 
 def threads_warning(threads: int) -> str:
-    """A one-line warning when `threads` exceeds the cores other processes leave idle ("" else):
-    timed updates and the ETA then read slow because the machine is shared, not slow."""
+    """A one-line warning when `threads` exceeds the machine's cores, or the cores other processes
+    leave idle ("" else): timed updates and the ETA then read slow because threads contend for
+    cores, not because the machine is slow."""
+    if threads > cpu_cores():
+        return (f"warning: {threads} torch threads on {cpu_cores()} cores: they take turns on the "
+                f"cores, and timings will read slow; --threads {cpu_cores()} or fewer")
     busy = busy_cores()
     if busy is None or busy < 0.5:
         return ""

@@ -159,6 +159,7 @@ def test_busy_cores_sees_another_process_and_the_run_warns_when_its_threads_exce
     assert rundir.threads_warning(2).startswith("warning: 2 torch threads but only 1 of 2 cores idle (1.2 busy")
     monkeypatch.setattr(rundir, "busy_cores", lambda: 0.2)
     assert rundir.threads_warning(2) == ""
+    assert rundir.threads_warning(64).startswith("warning: 64 torch threads on 2 cores")  # far beyond the cores
 
 
 def test_the_first_line_carries_the_threads_warning(tmp_path, capsys, monkeypatch):
@@ -561,6 +562,27 @@ def test_an_allocation_too_large_for_the_machine_is_one_line_and_writes_no_run(t
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("c2rl: error: out of memory")
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("flag,value", [("--stoch-size", 100_000_000), ("--deter-size", 10_000_000),
+                                        ("--cnn-depth", 100_000), ("--batch-size", 10_000_000)])
+def test_sizes_that_cannot_fit_are_refused_naming_the_flag_before_anything_is_built(flag, value, tmp_path, capsys,
+                                                                                    monkeypatch):
+    built = []
+    monkeypatch.setattr(c2rl, "Run", lambda *a, **k: built.append(a))
+    main_fails(["--preset", "tiny", flag, value, "--logdir", tmp_path / "run"], capsys,
+               f"for {flag} {value}; a smaller {flag} fits")
+    assert not built and not (tmp_path / "run").exists()
+
+
+def test_the_memory_estimate_counts_the_real_weights_and_grows_with_every_size():
+    cfg = config("tiny")
+    weights = sum(p.numel() for p in c2rl.Agent(cfg, 6).parameters())
+    assert c2rl.update_bytes(cfg) > 16 * weights  # weights, gradients and Adam's two moments, fp32
+    for name in c2rl.SIZES:
+        assert c2rl.update_bytes(dataclasses.replace(cfg, **{name: 2 * getattr(cfg, name)})) > c2rl.update_bytes(cfg), name
+    paper = c2rl.update_bytes(c2rl.new_config({"preset": "paper"}))
+    assert 2 * 2 ** 30 < paper < 4 * 2 ** 30  # the paper preset's update peaked at 3.76 GiB of RSS (docs/performance.md)
 
 
 def test_a_checkpoint_whose_config_holds_the_run_directory_flags_resumes(interrupted_run):
