@@ -263,6 +263,9 @@ def publish(run_dirs: list[Path], root: Path) -> list[dict]:
     "env_steps"}]. Every run is checked before anything is written: a record already there whose
     rows are not a prefix of the run's (a run of that name started anew, or rows the run no longer
     has) is refused, so a copy can lengthen a record, never replace it."""
+    if (run := rundir.run_directory_of(Path(root) / "record")) is not None:
+        raise ValueError(f"--to {root} lies in the run directory {run}, whose files no tool writes; "
+                         f"give a ROOT outside it")
     plans = []
     for d in map(Path, run_dirs):
         read_run(d)  # a c2rl run directory with valid rows

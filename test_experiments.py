@@ -87,7 +87,8 @@ def test_no_command_writes_over_a_runs_own_files_or_a_file_of_another_kind(tmp_p
     for argv in (["summary", run, "--out", run / "metrics.jsonl"], ["plot", run, "--out", run / "checkpoints" / "latest.pt"],
                  ["plot", run, "--out", run / "config.json"], ["summary", run, other, "--profile", run / "new.png"],
                  ["analyze", run, "--out", run / "episodes" / "000000-50.npz"],
-                 ["similarity", "--out", run / "episodes" / "x.png", "--episodes", "2", "--updates", "1"]):
+                 ["similarity", "--out", run / "episodes" / "x.png", "--episodes", "2", "--updates", "1"],
+                 ["publish", other, "--to", run / "records"]):
         assert experiments.main([str(a) for a in argv]) == 2, argv
         err = capsys.readouterr().err.strip()
         assert f"lies in the run directory {run}" in err and len(err.splitlines()) == 1, err
