@@ -53,8 +53,8 @@ import torch.nn.functional as F
 
 from rundir import (RUN_DIR_FLAGS, SIGNALS_RECEIVED, STOP_SIGNALS, BadInput, Interrupted,
                     NonFiniteLoss, RunDirFlags, WriteFailed, check_finite, cpu_cores, cpu_identity,
-                    flag, interruptible, memory_available, open_run_dir, read_checkpoint,
-                    resumed_settings, say, signals_held)
+                    dm_control_suite, flag, interruptible, memory_available, open_run_dir,
+                    read_checkpoint, resumed_settings, say, signals_held)
 
 
 # --- config ---------------------------------------------------------------------------------------
@@ -181,12 +181,7 @@ def task_parts(task: str) -> tuple[str, str]:
 
 
 def all_tasks():
-    try:
-        from dm_control import suite
-    except RuntimeError:  # dm_control refuses a MUJOCO_GL it does not know, on import
-        raise BadInput(f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} is not a renderer dm_control "
-                       f"knows; use egl (headless, the default), osmesa or glfw") from None
-    return suite.ALL_TASKS
+    return dm_control_suite().ALL_TASKS
 
 
 POSITIVE = ("steps", "action_repeat", "time_limit", "cnn_depth", "deter_size", "stoch_size",
@@ -870,7 +865,7 @@ class DMCEnv:
     def __init__(self, task: str, *, seed: int, action_repeat: int, time_limit: int, size: int = 64,
                  camera: int = 0, fast_render: bool = False, background=None):
         """background: a natural_bg.VideoSource (natural DMC) or None (standard)."""
-        from dm_control import suite
+        suite = dm_control_suite()
         domain, name = task_parts(task)
         with signals_held():
             self.env = suite.load(domain, name, task_kwargs={"random": seed})

@@ -123,45 +123,6 @@ def mean_std_curve(runs: list[dict], metric: str = "eval_return") -> tuple[np.nd
     return grid, values.mean(0), values.std(0)
 
 
-def check_out(out, flag: str = "--out") -> Path:
-    """An output file must be one this process can write, outside every run directory, proved
-    before any work starts by creating (and removing) a file beside it: ValueError with one line if
-    its directory is missing, it is a directory, it lies in a run directory (run.json or a
-    checkpoint there), or the directory refuses a new file (read-only, full, /proc)."""
-    path = Path(out)
-    parent = path.resolve().parent
-    if not parent.is_dir():
-        raise ValueError(f"{flag} {out}: the directory {parent} does not exist")
-    if path.is_dir():
-        raise ValueError(f"{flag} {out} is a directory, not a file; give a file name")
-    if (run := rundir.run_directory_of(path)) is not None:
-        raise ValueError(f"{flag} {out} lies in the run directory {run}, whose files no tool writes; "
-                         f"give a path outside it")
-    try:
-        rundir.prove_writable(parent)
-    except OSError as e:
-        raise ValueError(f"{flag} {out} cannot be written ({e.strerror or type(e).__name__})") from None
-    return path
-
-
-OUTPUT_KINDS = {"png": ("a PNG", lambda head: head.startswith(b"\x89PNG\r\n\x1a\n")),
-                "summary": ("a summary", lambda head: not head.strip() or head.lstrip().startswith(b"|"))}
-
-
-def check_kind(out, flag: str, kind: str, overwrite: bool = False):
-    """An existing file at `out` is replaced only when it is this command's own kind of output (a
-    PNG; a summary's markdown tables), or with --overwrite: ValueError with one line otherwise."""
-    path = Path(out)
-    if overwrite or not path.is_file():
-        return
-    name, ours = OUTPUT_KINDS[kind]
-    with open(path, "rb") as f:
-        head = f.read(64)
-    if not ours(head):
-        raise ValueError(f"{flag} {out} exists and is not {name} this command writes; choose another "
-                         f"name, or add --overwrite to replace it")
-
-
 def save_figure(fig, out: Path):
     """The PNG through a temp file: an existing figure is the old one or the new one, never half."""
     rundir.atomic_write(Path(out), lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
@@ -195,7 +156,7 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
          metrics=("eval_return",), random: bool = False) -> Path:
     """One panel per task, one curve per run_groups entry and metric (a line style each): mean ±
     std over seeds; with `random`, random actions on the same held-out episodes in grey."""
-    check_out(out)
+    rundir.check_out(out)
     if names is None:  # a run given twice is one seed, not two
         run_dirs = unique_runs(run_dirs)[0]
     groups = run_groups(run_dirs, names, metrics)
@@ -263,9 +224,7 @@ def publish(run_dirs: list[Path], root: Path) -> list[dict]:
     "env_steps"}]. Every run is checked before anything is written: a record already there whose
     rows are not a prefix of the run's (a run of that name started anew, or rows the run no longer
     has) is refused, so a copy can lengthen a record, never replace it."""
-    if (run := rundir.run_directory_of(Path(root) / "record")) is not None:
-        raise ValueError(f"--to {root} lies in the run directory {run}, whose files no tool writes; "
-                         f"give a ROOT outside it")
+    rundir.check_outside_runs(Path(root) / "record", f"--to {root}")
     plans = []
     for d in map(Path, run_dirs):
         read_run(d)  # a c2rl run directory with valid rows
@@ -488,7 +447,7 @@ def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, see
     if max_episodes < 2:
         raise ValueError(f"--episodes must be >= 2 (pairs come from different episodes), got {max_episodes}")
     if out is not None:
-        check_out(out)
+        rundir.check_out(out)
     agent, cfg, ckpt = load_agent(run_dir)
     files = rundir.episode_files(Path(run_dir) / "episodes")[-max_episodes:]
     if len(files) < 2:
@@ -547,7 +506,7 @@ def similarity_experiment(task: str, episodes: int, updates: int, seed: int, pre
     if not 0 <= seed < 2 ** 31:
         raise ValueError(f"--seed must be in [0, 2^31), got {seed}")
     if out is not None:  # before the experiment, not after it
-        check_out(out)
+        rundir.check_out(out)
     if preset == "auto":  # as c2rl.py's --preset auto on this machine: the experiment runs on the CPU
         preset = c2rl.auto_preset("cpu")[0]
     c2rl.keep_freed_memory()
@@ -722,10 +681,10 @@ def check_root(root: Path):
         (root / "logs").mkdir(exist_ok=True)
     except OSError as e:
         raise ValueError(f"--logdir {root} cannot be created ({e.strerror or type(e).__name__})") from None
-    check_out(root / "logs" / "run.log", "--logdir")
-    check_out(root / "summary.md", "--logdir")
-    check_kind(root / "summary.md", "--logdir", "summary")
-    check_kind(root / "curves.png", "--logdir", "png")
+    rundir.check_out(root / "logs" / "run.log", "--logdir")
+    rundir.check_out(root / "summary.md", "--logdir")
+    rundir.check_kind(root / "summary.md", "--logdir", "summary")
+    rundir.check_kind(root / "curves.png", "--logdir", "png")
 
 
 HORIZON = 100_000  # a sweep of runs longer than this tabulates them at each multiple of it
@@ -1275,7 +1234,7 @@ def fraction_above(scores, taus, axis: int = -1) -> np.ndarray:
 def profile_figure(run_dirs: list[Path], out: Path) -> Path:
     """The performance profile of each background and method over its tasks, with the
     stratified-bootstrap 95% band of each point."""
-    check_out(out, "--profile")
+    rundir.check_out(out, "--profile")
     groups = {k: v for k, v in normalised_scores(run_dirs).items() if len(v) > 1}
     if not groups:
         raise ValueError("a performance profile needs finished runs of two or more tasks")
@@ -1388,8 +1347,8 @@ def main(argv=None) -> int:
             args.out = f"similarity_{Path(args.run).resolve().name}.png"
         for name, kind in outs:  # an existing file of another kind is kept, unless --overwrite
             if getattr(args, name) is not None:
-                check_out(getattr(args, name), f"--{name}")
-                check_kind(getattr(args, name), f"--{name}", kind, args.overwrite)
+                rundir.check_out(getattr(args, name), f"--{name}")
+                rundir.check_kind(getattr(args, name), f"--{name}", kind, args.overwrite)
         if args.command == "plot":
             print(f"wrote {plot(args.runs, args.out, args.title, args.names, tuple(args.metric), args.random)}")
         elif args.command == "analyze":
@@ -1404,13 +1363,13 @@ def main(argv=None) -> int:
         elif args.command == "costs":
             print(costs_table([Path(d) for d in args.runs]))
         elif args.command == "summary":
-            out = None if args.out is None else check_out(args.out)
-            profile = None if args.profile is None else check_out(args.profile, "--profile")
+            out = None if args.out is None else rundir.check_out(args.out)
+            profile = None if args.profile is None else rundir.check_out(args.profile, "--profile")
             if any(h < 1 for h in args.horizons):
                 raise ValueError("--horizons must be env steps >= 1")
-            dirs = [Path(d) for d in args.runs]  # summary_text names a run given twice; the rest take it once
-            text = summary_text(dirs, args.horizons, random_curves(unique_runs(dirs)[0]) if args.random else None)
-            dirs = unique_runs(dirs)[0]
+            given = [Path(d) for d in args.runs]  # summary_text names a run given twice
+            dirs = unique_runs(given)[0]
+            text = summary_text(given, args.horizons, random_curves(dirs) if args.random else None)
             print(text)
             if out is not None:
                 rundir.atomic_write(out, lambda tmp: tmp.write_text(text + "\n"))

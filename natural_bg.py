@@ -22,7 +22,6 @@ import logging
 import os
 import pickle
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -256,31 +255,14 @@ def preview(task: str, out: str, video_dir: str | None, steps: int, seed: int, s
     """A strip of standard, mask and natural frames of a dm_control task under random actions."""
     if steps < 1:
         raise ValueError(f"--steps must be >= 1, got {steps}")
-    if not Path(out).resolve().parent.is_dir():
-        raise ValueError(f"--out {out}: the directory {Path(out).resolve().parent} does not exist")
-    if Path(out).is_dir():
-        raise ValueError(f"--out {out} is a directory, not a file; give a file name")
+    import rundir  # the tools' output checks: proved writable, outside every run, its own kind
+    rundir.check_out(out)
     if Path(out).suffix.lower() not in IMAGE_EXTS:
         raise ValueError(f"--out {out}: an image is written by its extension, one of "
                          f"{', '.join(IMAGE_EXTS)}")
-    from rundir import run_directory_of
-    if (run := run_directory_of(Path(out))) is not None:
-        raise ValueError(f"--out {out} lies in the run directory {run}, whose files no tool writes; "
-                         f"give a path outside it")
-    if Path(out).is_file() and not overwrite and Path(out).read_bytes()[:8] != b"\x89PNG\r\n\x1a\n":
-        raise ValueError(f"--out {out} exists and is not a PNG this command writes; choose another "
-                         f"name, or add --overwrite to replace it")
-    try:  # proved writable before any frame is rendered
-        with tempfile.NamedTemporaryFile(dir=Path(out).resolve().parent, suffix=".probe"):
-            pass
-    except OSError as e:
-        raise ValueError(f"--out {out} cannot be written ({e.strerror or type(e).__name__})") from None
+    rundir.check_kind(out, "--out", "png", overwrite)
     import imageio.v3 as iio
-    try:
-        from dm_control import suite
-    except RuntimeError:  # dm_control refuses a MUJOCO_GL it does not know, on import
-        raise ValueError(f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} is not a renderer dm_control "
-                         f"knows; use egl (headless, the default), osmesa or glfw") from None
+    suite = rundir.dm_control_suite()
     parts = [(d, t) for d, t in suite.ALL_TASKS if f"{d}_{t}" == task]
     if not parts:
         raise ValueError(f"unknown task {task!r} (dm_control suite tasks are domain_task, e.g. walker_walk)")

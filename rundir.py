@@ -207,6 +207,61 @@ def run_directory_of(path: Path) -> Path | None:
     return None
 
 
+def check_outside_runs(path: Path, what: str):
+    """BadInput when `path` would be written in a run directory (run_directory_of)."""
+    if (run := run_directory_of(path)) is not None:
+        raise BadInput(f"{what} lies in the run directory {run}, whose files no tool writes; give a "
+                       f"path outside it")
+
+
+def check_out(out, flag: str = "--out") -> Path:
+    """An output file of a tool must be one this process can write, outside every run directory,
+    proved before any work starts by creating (and removing) a file beside it: BadInput with one
+    line if its directory is missing, it is a directory, it lies in a run directory, or the
+    directory refuses a new file (read-only, full, /proc)."""
+    path = Path(out)
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        raise BadInput(f"{flag} {out}: the directory {parent} does not exist")
+    if path.is_dir():
+        raise BadInput(f"{flag} {out} is a directory, not a file; give a file name")
+    check_outside_runs(path, f"{flag} {out}")
+    try:
+        prove_writable(parent)
+    except OSError as e:
+        raise BadInput(f"{flag} {out} cannot be written ({e.strerror or type(e).__name__})") from None
+    return path
+
+
+OUTPUT_KINDS = {"png": ("a PNG", lambda head: head.startswith(b"\x89PNG\r\n\x1a\n")),
+                "summary": ("a summary", lambda head: not head.strip() or head.lstrip().startswith(b"|"))}
+
+
+def check_kind(out, flag: str, kind: str, overwrite: bool = False):
+    """An existing file at `out` is replaced only when it is the tool's own kind of output (a PNG;
+    a summary's markdown tables), or with --overwrite: BadInput with one line otherwise."""
+    path = Path(out)
+    if overwrite or not path.is_file():
+        return
+    name, ours = OUTPUT_KINDS[kind]
+    with open(path, "rb") as f:
+        head = f.read(64)
+    if not ours(head):
+        raise BadInput(f"{flag} {out} exists and is not {name} this command writes; choose another "
+                       f"name, or add --overwrite to replace it")
+
+
+def dm_control_suite():
+    """dm_control's suite, imported; an unknown MUJOCO_GL, which dm_control refuses on import, is
+    BadInput with one line."""
+    try:
+        from dm_control import suite
+    except RuntimeError:
+        raise BadInput(f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} is not a renderer dm_control "
+                       f"knows; use egl (headless, the default), osmesa or glfw") from None
+    return suite
+
+
 def prove_writable(directory: Path):
     """Create and remove a 4 KiB file in `directory`, OSError if it cannot take one: bytes, not an
     empty file, so a full disk fails this too; the file is gone however it ends."""
