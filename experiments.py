@@ -443,12 +443,8 @@ def load_agent(run_dir: Path):
     return agent.eval(), cfg, ckpt
 
 
-def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, seed: int = 0) -> dict:
-    if max_episodes < 2:
-        raise ValueError(f"--episodes must be >= 2 (pairs come from different episodes), got {max_episodes}")
-    if out is not None:
-        rundir.check_out(out)
-    agent, cfg, ckpt = load_agent(run_dir)
+def stored_episodes(run_dir: Path, max_episodes: int) -> list[dict]:
+    """The run's last `max_episodes` stored (training) episodes: obs, action, reward."""
     files = rundir.episode_files(Path(run_dir) / "episodes")[-max_episodes:]
     if len(files) < 2:
         raise ValueError(f"{run_dir}: analyze needs at least two stored episodes")
@@ -460,37 +456,139 @@ def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, see
                 episodes.append({k: ep[k] for k in ("obs", "action", "reward")})
         except Exception as e:
             raise ValueError(f"{run_dir}: episode {path.name} is unreadable ({type(e).__name__})") from None
+    return episodes
+
+
+def played_episodes(ckpt: dict, episodes: int) -> dict:
+    """The checkpoint's agent playing at least `episodes` episodes of its evaluation environments
+    with the evaluation action tanh(μ) (c2rl.evaluate, on the CPU, on the run's own seeds and
+    threads) -> {row name: [episodes]}: "eval_return" on the held-out videos and, for the natural
+    background, "eval_return_train" on the training videos: the same policy on both, so a gap
+    between them is the videos', not the policy's."""
+    cfg = c2rl.dataclasses.replace(c2rl.Config(**ckpt["config"]), device="cpu", eval_train_videos=True)
+    run = c2rl.make_run(cfg, quiet=True)
+    run.agent.load_state_dict(ckpt["agent"])
+    run.agent.eval()
+    played = defaultdict(list)
+    while min(map(len, played.values()), default=0) < episodes:
+        for name, eps in c2rl.evaluate(run, run.cfg)["episodes"].items():
+            played[name] += eps
+    return {name: eps[:episodes] for name, eps in played.items()}
+
+
+# the episodes Eq. 15 is measured on: a run's stored ones, then those its final agent plays
+EPISODE_SETS = {"stored": "stored (training videos, as collected)", "eval_return": "held-out videos, final policy",
+                "eval_return_train": "training videos, final policy"}
+
+
+def check_analysis_counts(max_episodes: int, played: int):
+    if max_episodes < 2 or played < 0 or played == 1:
+        raise ValueError(f"--episodes must be >= 2 and --played 0 or >= 2 (pairs come from different "
+                         f"episodes), got {max_episodes} and {played}")
+
+
+def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, seed: int = 0,
+            played: int = 0) -> dict:
+    """Eq. 15 on a run's latent states, with its latest world model and its own DSCL bins (the
+    checkpoint's R_min / R_max) -> {"run", "config", "sets": {EPISODE_SETS name: {"episodes",
+    "bins", "positive", "negative" (summarize), "gap": positive − negative mean}}}: its last
+    `max_episodes` stored episodes and, `played` > 0, that many episodes its agent plays on the
+    held-out (and training) videos (played_episodes). `out`: the histograms as a PNG."""
+    check_analysis_counts(max_episodes, played)
+    if out is not None:
+        rundir.check_out(out)
+    agent, cfg, ckpt = load_agent(run_dir)
+    sets = {"stored": stored_episodes(run_dir, max_episodes)}
+    if played:
+        sets.update(played_episodes(ckpt, played))
     low, high = ckpt["return_range"]
     if not np.isfinite(low):  # never trained: the range of the stored episodes
         replay, return_range = c2rl.Replay(np.random.default_rng(seed), cfg.return_window), c2rl.ReturnRange()
-        for ep in episodes:
+        for ep in sets["stored"]:
             replay.add(ep)
             return_range.update(replay.episodes[-1]["limited"])
         low, high = return_range.low, return_range.high
-    z, bins, ids = encode_episodes(agent, cfg, episodes, low, high)
-    sims = pair_similarities(z, bins, ids, np.random.default_rng(seed))
-    result = {"run": str(run_dir), "episodes": len(episodes), "bins": int(len(np.unique(bins))),
-              **summarize(sims)}
+    result, sims_by_set = {"run": str(run_dir), "config": ckpt["config"], "sets": {}}, {}
+    for name, episodes in sets.items():
+        z, bins, ids = encode_episodes(agent, cfg, episodes, low, high)
+        sims_by_set[name] = pair_similarities(z, bins, ids, np.random.default_rng(seed))
+        summary = summarize(sims_by_set[name])
+        result["sets"][name] = {"episodes": len(episodes), "bins": int(len(np.unique(bins))), **summary,
+                                "gap": summary["positive"]["mean"] - summary["negative"]["mean"]}
     if out is not None:
-        histogram({f"{cfg.method}": sims}, out, f"{cfg.task}: Eq. 15 cosine similarity of latent states")
+        histogram({EPISODE_SETS[name]: sims for name, sims in sims_by_set.items()}, out,
+                  f"{Path(run_dir).resolve().name} ({label(group_key(ckpt['config']))}): Eq. 15 cosine similarity")
         result["png"] = str(out)
     return result
 
 
-def histogram(by_method: dict, out: Path, title: str):
+def analysis_table(results: list[dict]) -> str:
+    """analyze() of several runs as markdown: one row per run and episode set, then per task and set
+    over seeds each arm's positive − negative gap (mean ± std, 95% t-interval), then each C2RL arm's
+    gap against CVRL's (95% Welch): does DSCL draw same-return states closer than other states, more
+    than CVRL does, on the videos it trained on and on the held-out ones?"""
+    lines = ["| run | set | episodes | bins | positive | negative | positive − negative |", "|-|-|-|-|-|-|-|"]
+    gaps = defaultdict(list)  # (task, background, set, method, β) -> gaps over seeds
+    for r in results:
+        cfg = r["config"]
+        for name, s in r["sets"].items():
+            lines.append(f"| {Path(r['run']).name} | {EPISODE_SETS[name]} | {s['episodes']} | {s['bins']} | "
+                         f"{s['positive']['mean']:.3f} ± {s['positive']['std']:.3f} | "
+                         f"{s['negative']['mean']:.3f} ± {s['negative']['std']:.3f} | {s['gap']:.3f} |")
+            if np.isfinite(s["gap"]):
+                task, method, beta = group_key(cfg)
+                gaps[(task, cfg.get("background", "standard"), name, method, beta)].append(s["gap"])
+    arm = lambda key: "cvrl" if key[3] == "cvrl" else f"c2rl β={key[4]:g}"
+    order = lambda k: (k[0], k[1], list(EPISODE_SETS).index(k[2]), k[3] != "cvrl", k[4] or 0.0)
+    ci = lambda x: "[{:.3f}, {:.3f}]".format(*mean_ci(x)) if len(x) > 1 else "-"
+    lines += ["", "| task | background | set | arm | seeds | positive − negative, mean ± std | 95% CI |",
+              "|-|-|-|-|-|-|-|"]
+    for key in sorted(gaps, key=order):
+        x = np.array(gaps[key])
+        spread = f"{x[0]:.3f}" if len(x) == 1 else f"{x.mean():.3f} ± {x.std():.3f}"
+        lines.append(f"| {key[0]} | {key[1]} | {EPISODE_SETS[key[2]]} | {arm(key)} | {len(x)} | {spread} | {ci(x)} |")
+    lines += ["", "| task | background | set | arm | seeds (arm, CVRL) | its gap − CVRL's | 95% CI | reading |",
+              "|-|-|-|-|-|-|-|-|"]
+    for key in sorted(gaps, key=order):
+        cvrl = gaps.get((*key[:3], "cvrl", None), [])
+        if key[3] != "cvrl" and len(gaps[key]) > 1 and len(cvrl) > 1:
+            lines.append(f"| {key[0]} | {key[1]} | {EPISODE_SETS[key[2]]} | {arm(key)} | {len(gaps[key])}, "
+                         f"{len(cvrl)} | {difference_cells(gaps[key], cvrl, (arm(key), 'cvrl'), 3)} |")
+    return without_empty_tables("\n".join(lines))
+
+
+def analysis_figures(run_dirs: list[Path], out: str | None, figures: str) -> list[Path]:
+    """Where analyze draws each run's histograms: `out` for one run, else similarity_RUNNAME.png in
+    `figures` (beside the others, never in a run); checked before any work starts."""
+    if out is not None and len(run_dirs) > 1:
+        raise ValueError(f"--out names one PNG, for one run; {len(run_dirs)} runs draw theirs into --figures")
+    names = [Path(d).resolve().name for d in run_dirs]
+    clash = next((n for n in names if names.count(n) > 1), None)
+    if clash is not None:
+        raise ValueError(f"two runs are named {clash}: their figures would share one name; analyze them apart")
+    pngs = [Path(out)] if out is not None else [Path(figures) / f"similarity_{n}.png" for n in names]
+    for png in pngs:
+        rundir.check_out(png, "--out" if out is not None else "--figures")
+    return pngs
+
+
+def histogram(panels: dict, out: Path, title: str):
+    """One panel per entry of `panels` ({name: {"positive": sims, "negative": sims}}), the two
+    kinds of pairs overlaid with their means in the legend."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 3.6))
-    for method, sims in by_method.items():
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False, sharey=True)
+    for ax, (name, sims) in zip(axes[0], panels.items()):
         for kind, values in sims.items():
             if len(values):
                 ax.hist(values, bins=50, range=(-1, 1), alpha=0.5, density=True,
-                        label=f"{method} {kind} ({values.mean():.3f})")
-    ax.set_xlabel("cosine similarity S(s_i, s_j)")
-    ax.set_ylabel("density")
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8)
+                        label=f"{kind} ({values.mean():.3f})")
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("cosine similarity S(s_i, s_j)")
+        ax.legend(fontsize=8)
+    axes[0][0].set_ylabel("density")
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     save_figure(fig, out)
     plt.close(fig)
@@ -980,17 +1078,23 @@ def summary_text(run_dirs: list[Path], horizons=(), random: dict | None = None) 
     return "\n\n".join(b for b in blocks if b.strip() and not is_empty_table(b))
 
 
+def without_empty_tables(text: str) -> str:
+    """Markdown blocks, those that are a table with no row left out."""
+    return "\n\n".join(b for b in text.split("\n\n") if not is_empty_table(b))
+
+
 def is_empty_table(block: str) -> bool:
     """A markdown table with its header and no row (nothing of its kind to show yet)."""
     lines = block.strip().splitlines()
     return len(lines) == 2 and lines[0].startswith("|") and set(lines[1]) <= set("|-")
 
 
-def difference_cells(a, b) -> str:
-    """"diff | [low, high] | reading" of C2RL values `a` against CVRL values `b` (Welch, 95%)."""
+def difference_cells(a, b, names=("C2RL", "CVRL"), digits: int = 1) -> str:
+    """"diff | [low, high] | reading" of values `a` against values `b` over seeds (Welch, 95%), the
+    reading naming the one ahead (`names`) where the interval excludes 0."""
     diff, low, high = welch_ci(a, b)
-    reading = "C2RL ahead" if low > 0 else "CVRL ahead" if high < 0 else "not distinguishable"
-    return f"{diff:.1f} | [{low:.1f}, {high:.1f}] | {reading}"
+    reading = f"{names[0]} ahead" if low > 0 else f"{names[1]} ahead" if high < 0 else "not distinguishable"
+    return f"{diff:.{digits}f} | [{low:.{digits}f}, {high:.{digits}f}] | {reading}"
 
 
 def comparison_table(run_dirs: list[Path]) -> str:
@@ -1072,7 +1176,7 @@ def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) ->
     and the data efficiency (mean ± std, ddof 0, and the 95% t-interval of the mean), the gap of the
     training videos' score over the held-out one and, given `random` (random_curves), the score of
     random actions on the same episodes; then C2RL − CVRL of both with Welch intervals, one row per
-    C2RL β."""
+    C2RL β, and each β ≠ 0 against β = 0 (DSCL off: the paper's ablation) the same way."""
     groups = horizon_groups(run_dirs, horizons, random)
     ci = lambda x: "[{:.1f}, {:.1f}]".format(*mean_ci(x)) if len(x) > 1 else "-"
     lines = ["| task | background | env steps | method | seeds | score (last 3) | 95% CI | data efficiency (mean of "
@@ -1093,10 +1197,70 @@ def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) ->
         if len(a) > 1 and len(b) > 1:  # each β against CVRL on its own
             cells = [difference_cells([p[n] for p in a], [p[n] for p in b]) for n in ("score", "efficiency")]
             lines.append(f"| {task} | {bg} | {h} | {beta:g} | {len(a)}, {len(b)} | {cells[0]} | {cells[1]} |")
-    return "\n".join(lines)
+    lines += ["", "| task | background | env steps | C2RL's β | seeds (β, β = 0) | β − (β = 0) score | 95% CI | reading | "
+              "β − (β = 0) data efficiency | 95% CI | reading |", "|-|-|-|-|-|-|-|-|-|-|-|"]
+    for task, bg, h, beta in sorted({(k[0], k[1], k[4], k[3]) for k in groups if k[2] == "c2rl" and k[3] != 0}):
+        a, b = groups.get((task, bg, "c2rl", beta, h), []), groups.get((task, bg, "c2rl", 0.0, h), [])
+        if len(a) > 1 and len(b) > 1:  # the paper's ablation: DSCL on at β against DSCL off
+            names = (f"β={beta:g}", "β=0")
+            cells = [difference_cells([p[n] for p in a], [p[n] for p in b], names) for n in ("score", "efficiency")]
+            lines.append(f"| {task} | {bg} | {h} | {beta:g} | {len(a)}, {len(b)} | {cells[0]} | {cells[1]} |")
+    return without_empty_tables("\n".join(lines))
 
 
 EDGE = 0.95  # |tanh μ| at or above it: the actor's mode sits at the action box's edge (README: Reading a flat run)
+
+
+def response_points(groups: dict, task: str, background: str, horizon: int) -> dict:
+    """Fig. 5c's numbers at one horizon, from horizon_groups: {"betas", "scores" (per β, over
+    seeds), "means", "half" (half-widths of the 95% t-intervals; 0 for one seed), "cvrl" (mean,
+    low, high; low = high = mean for one seed; None without CVRL), "random" (random actions'
+    mean score over the runs, nan where not played)}."""
+    at = {k[2:4]: v for k, v in groups.items() if k[:2] == (task, background) and k[4] == horizon}
+    betas = sorted(b for m, b in at if m == "c2rl")
+    scores = [np.array([p["score"] for p in at[("c2rl", b)]]) for b in betas]
+    half = lambda x: x.mean() - mean_ci(x)[0] if len(x) > 1 else 0.0
+    cvrl = np.array([p["score"] for p in at.get(("cvrl", None), [])])
+    chance = [p["score_random"] for ps in at.values() for p in ps]
+    return {"betas": betas, "scores": scores, "means": [x.mean() for x in scores], "half": [half(x) for x in scores],
+            "cvrl": None if not len(cvrl) else (cvrl.mean(), *(mean_ci(cvrl) if len(cvrl) > 1 else (cvrl.mean(),) * 2)),
+            "random": float(np.nanmean(chance)) if np.isfinite(chance).any() else float("nan")}
+
+
+def response_figure(run_dirs: list[Path], horizons, out: Path, random: dict | None = None) -> Path:
+    """Fig. 5c's shape: per task and background (a row) and horizon (a column), C2RL's score
+    against β — the mean over seeds with its 95% t-interval, each seed a dot — and CVRL's mean with
+    its interval as a band; random actions on the same episodes dashed, given `random`."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    groups = horizon_groups(unique_runs(run_dirs)[0], horizons, random)
+    panels = sorted({(k[0], k[1]) for k in groups if k[2] == "c2rl"})
+    if not panels:
+        raise ValueError("--response: no C2RL run has been evaluated at a horizon of --horizons yet")
+    fig, axes = plt.subplots(len(panels), len(horizons), figsize=(4 * len(horizons), 3.2 * len(panels)),
+                             squeeze=False)
+    for row, (task, bg) in enumerate(panels):
+        for col, h in enumerate(horizons):
+            ax, r = axes[row][col], response_points(groups, task, bg, h)
+            for b, x in zip(r["betas"], r["scores"]):
+                ax.plot(np.full(len(x), b), x, ".", color="C0", alpha=0.4)
+            if r["betas"]:
+                ax.errorbar(r["betas"], r["means"], yerr=r["half"], color="C0", marker="o", capsize=3,
+                            label="C2RL, 95% CI")
+            if r["cvrl"] is not None:
+                ax.axhline(r["cvrl"][0], color="C1", label="CVRL, 95% CI")
+                ax.axhspan(r["cvrl"][1], r["cvrl"][2], color="C1", alpha=0.2)
+            if np.isfinite(r["random"]):
+                ax.axhline(r["random"], color="grey", ls="--", label="random actions")
+            ax.set_title(f"{task} ({bg}), {steps_label(h)} env steps", fontsize=9)
+            ax.set_xlabel("β (DSCL weight, Eq. 9)")
+            ax.set_ylabel("score (last 3 held-out evaluations)")
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, out)
+    plt.close(fig)
+    return Path(out)
 
 
 def steps_label(steps: float) -> str:
@@ -1280,10 +1444,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also random actions on the runs' own held-out evaluation episodes (physics only, minutes)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --out that is not this command's own kind of file")
-    p = sub.add_parser("analyze", help="Eq. 15 similarities of a run's latent states")
-    p.add_argument("run", help="run directory")
-    p.add_argument("--out", default=None, help="histogram PNG (default: similarity_RUNNAME.png here)")
+    p = sub.add_parser("analyze", help="Eq. 15 similarities of runs' latent states, per run and per arm over seeds")
+    p.add_argument("runs", nargs="+", metavar="run", help="run directories")
+    p.add_argument("--out", default=None, help="one run's histogram PNG (default: similarity_RUNNAME.png in --figures)")
+    p.add_argument("--figures", default=".", metavar="DIR", help="directory of each run's similarity_RUNNAME.png")
+    p.add_argument("--table", default=None, metavar="MD", help="markdown file of the tables (default: print only)")
     p.add_argument("--episodes", type=int, default=100, help="most recent stored episodes to encode")
+    p.add_argument("--played", type=int, default=0, metavar="N",
+                   help="also N episodes the final agent plays on the held-out (and training) videos")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --out that is not this command's own kind of file")
     p = sub.add_parser("similarity", help="offline Fig. 5a: C2RL vs CVRL world models on one dataset")
@@ -1309,6 +1477,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also each method's score, data efficiency and C2RL − CVRL as they stood at these env steps")
     p.add_argument("--profile", default=None, metavar="PNG",
                    help="also the performance profile over tasks (fraction of runs above each normalised score)")
+    p.add_argument("--response", default=None, metavar="PNG",
+                   help="Fig. 5c: C2RL's score against β at each of --horizons, CVRL as a band")
     p.add_argument("--random", action="store_true",
                    help="also per task the score of random actions on the runs' own evaluation episodes (physics "
                         "only, minutes), beside the published 100k anchors")
@@ -1341,10 +1511,12 @@ def main(argv=None) -> int:
     if passthrough and args.command != "sweep":
         parser.error(f"unrecognized arguments: {' '.join(passthrough)}")
     try:
-        outs = {"plot": [("out", "png")], "analyze": [("out", "png")], "similarity": [("out", "png")],
-                "summary": [("out", "summary"), ("profile", "png")]}.get(args.command, [])
-        if args.command == "analyze" and args.out is None:  # beside the others, never in the run
-            args.out = f"similarity_{Path(args.run).resolve().name}.png"
+        outs = {"plot": [("out", "png")], "analyze": [("out", "png"), ("table", "summary")], "similarity": [("out", "png")],
+                "summary": [("out", "summary"), ("profile", "png"), ("response", "png")]}.get(args.command, [])
+        if args.command == "analyze":
+            check_analysis_counts(args.episodes, args.played)
+            args.runs, twice = unique_runs([Path(d) for d in args.runs])
+            figures = analysis_figures(args.runs, args.out, args.figures)
         for name, kind in outs:  # an existing file of another kind is kept, unless --overwrite
             if getattr(args, name) is not None:
                 rundir.check_out(getattr(args, name), f"--{name}")
@@ -1352,12 +1524,18 @@ def main(argv=None) -> int:
         if args.command == "plot":
             print(f"wrote {plot(args.runs, args.out, args.title, args.names, tuple(args.metric), args.random)}")
         elif args.command == "analyze":
-            out = Path(args.out)
-            r = analyze(Path(args.run), out, args.episodes)
-            print(f"{r['run']}: {r['episodes']} episodes, {r['bins']} bins; Eq. 15 cosine similarity")
-            for kind in ("positive", "negative"):
-                print(f"  {kind:<9} {r[kind]['mean']:.3f} ± {r[kind]['std']:.3f}  ({r[kind]['pairs']} pairs)")
-            print(f"wrote {out}")
+            for d, png in zip(args.runs, figures):  # every run readable before the first is analyzed
+                rundir.check_kind(png, "--figures", "png", args.overwrite)
+                c2rl.load_checkpoint(d, prefix="")
+            results = []
+            for d, png in zip(args.runs, figures):
+                results.append(analyze(d, png, args.episodes, played=args.played))
+                print(f"wrote {png}", flush=True)
+            text = "\n\n".join([analysis_table(results), *(["\n".join(twice)] if twice else [])])
+            print(text)
+            if args.table is not None:
+                rundir.atomic_write(Path(args.table), lambda tmp: tmp.write_text(text + "\n"))
+                print(f"wrote {args.table}")
         elif args.command == "baseline":
             print(baseline_table(baseline(Path(args.run), args.action, args.seed), args.action))
         elif args.command == "costs":
@@ -1367,15 +1545,20 @@ def main(argv=None) -> int:
             profile = None if args.profile is None else rundir.check_out(args.profile, "--profile")
             if any(h < 1 for h in args.horizons):
                 raise ValueError("--horizons must be env steps >= 1")
+            if args.response is not None and not args.horizons:
+                raise ValueError("--response draws the score at each of --horizons: give --horizons")
             given = [Path(d) for d in args.runs]  # summary_text names a run given twice
             dirs = unique_runs(given)[0]
-            text = summary_text(given, args.horizons, random_curves(dirs) if args.random else None)
+            random = random_curves(dirs) if args.random else None
+            text = summary_text(given, args.horizons, random)
             print(text)
             if out is not None:
                 rundir.atomic_write(out, lambda tmp: tmp.write_text(text + "\n"))
                 print(f"wrote {out}")
             if profile is not None:
                 print(f"wrote {profile_figure(dirs, profile)}")
+            if args.response is not None:
+                print(f"wrote {response_figure(dirs, args.horizons, Path(args.response), random)}")
         elif args.command == "publish":
             for r in publish([Path(d) for d in args.runs], Path(args.to)):
                 print(f"published {r['dir']}: {r['rows']} rows, to {r['env_steps']} env steps")

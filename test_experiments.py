@@ -431,10 +431,72 @@ def test_analyze_a_tiny_run_gives_finite_similarities_for_both_pair_kinds(tmp_pa
     cfg = tiny_cfg(tmp_path, task="cartpole_swingup")  # dense rewards: many bins
     logdir = str(tmp_path / "run")
     train(cfg, logdir)
-    r = experiments.analyze(Path(logdir), tmp_path / "sim.png")
+    r = experiments.analyze(Path(logdir), tmp_path / "sim.png")["sets"]["stored"]
     for kind in ("positive", "negative"):
         assert r[kind]["pairs"] > 0 and math.isfinite(r[kind]["mean"]) and math.isfinite(r[kind]["std"])
+    assert r["gap"] == r["positive"]["mean"] - r["negative"]["mean"]
     assert (tmp_path / "sim.png").exists()
+
+
+def test_analyze_plays_the_final_agent_on_the_runs_own_evaluation_episodes_of_both_videos(tmp_path):
+    """An agent never trained (the prefill outlasts the run) is the one every evaluation of the run
+    used, so the episodes analyze has it play are those evaluations' own, one by one: the same
+    held-out and training-video seeds, videos, noise and policy."""
+    cfg = tiny_cfg(tmp_path, task="cartpole_swingup", steps=300, prefill=1000, background="natural",
+                   eval_train_videos=True)
+    train(cfg, tmp_path / "run")
+    rows = [r for r in read_metrics(tmp_path / "run") if "eval_return" in r]
+    assert len(rows) == 3
+    played = experiments.played_episodes(c2rl.load_checkpoint(tmp_path / "run"), len(rows) * cfg.eval_episodes)
+    for name in ("eval_return", "eval_return_train"):
+        returns = np.array([ep["reward"].sum() for ep in played[name]]).reshape(len(rows), cfg.eval_episodes)
+        np.testing.assert_allclose(returns.mean(1), [r[name] for r in rows], rtol=1e-5)
+    r = experiments.analyze(tmp_path / "run", None, played=2)
+    assert list(r["sets"]) == list(experiments.EPISODE_SETS)
+    assert [r["sets"][k]["episodes"] for k in ("eval_return", "eval_return_train")] == [2, 2]
+
+
+def analysis_result(name: str, method: str, beta, seed: int, gaps: dict) -> dict:
+    """What analyze returns, its positive − negative gap per set given: {set: gap}."""
+    config = {"task": "walker_walk", "background": "natural", "method": method, "seed": seed,
+              **({"beta": beta} if beta is not None else {})}
+    sets = {k: {"episodes": 10, "bins": 5, "positive": {"mean": 0.5 + g, "std": 0.1, "pairs": 100},
+                "negative": {"mean": 0.5, "std": 0.1, "pairs": 100}, "gap": g} for k, g in gaps.items()}
+    return {"run": f"/x/{name}", "config": config, "sets": sets}
+
+
+def test_eq15_gap_per_arm_over_seeds_and_each_c2rl_arm_against_cvrl():
+    gaps = {("c2rl", 1.5): [0.10, 0.12, 0.14], ("c2rl", 0.0): [0.01, 0.02, 0.06], ("cvrl", None): [0.0, 0.01, 0.02]}
+    results = [analysis_result(f"{m}{b}_{seed}", m, b, seed, {"stored": g, "eval_return": g / 2})
+               for (m, b), values in gaps.items() for seed, g in enumerate(values)]
+    lines = experiments.analysis_table(results).splitlines()
+    assert sum(l.startswith("| c2rl1.5_0 |") for l in lines) == 2  # one row per run and set
+    held_out = experiments.EPISODE_SETS["eval_return"]
+    arm_rows = [l for l in lines if l.startswith(f"| walker_walk | natural | {held_out} |") and "| 3 |" in l]
+    assert [l.split(" | ")[3] for l in arm_rows] == ["cvrl", "c2rl β=0", "c2rl β=1.5"]  # CVRL, then β in order
+    x = np.array(gaps[("c2rl", 1.5)]) / 2
+    assert arm_rows[2].endswith(f"| {x.mean():.3f} ± {x.std():.3f} | " + "[{:.3f}, {:.3f}] |".format(*experiments.mean_ci(x)))
+    stored = experiments.EPISODE_SETS["stored"]
+    against = next(l for l in lines if l.startswith(f"| walker_walk | natural | {stored} | c2rl β=1.5 | 3, 3 |"))
+    assert against.endswith(experiments.difference_cells(gaps[("c2rl", 1.5)], gaps[("cvrl", None)],
+                                                         ("c2rl β=1.5", "cvrl"), 3) + " |")
+    assert "c2rl β=1.5 ahead" in against  # 0.12 ± 0.02 against 0.01 ± 0.01
+    one_seed = experiments.analysis_table(results[:1])  # nothing to compare: no table of differences
+    assert "gap − CVRL's" not in one_seed and "| c2rl β=1.5 | 1 | 0.100 | - |" in one_seed
+
+
+def test_analyze_of_several_runs_refuses_one_out_and_runs_of_one_name(tmp_path, capsys):
+    runs = finished_runs(tmp_path)
+    twin = tmp_path / "other" / "run0"
+    twin.parent.mkdir()
+    shutil.copytree(runs[0], twin)
+    (twin / "run.json").write_text(json.dumps({"run_id": "another", "runs": []}))
+    for argv, says in (([*runs, "--out", tmp_path / "a.png"], "--out names one PNG, for one run; 2 runs"),
+                       ([runs[0], twin], "two runs are named run0"),
+                       ([runs[0], "--played", "1"], "--played 0 or >= 2")):
+        assert experiments.main(["analyze", *map(str, argv)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert says in err and len(err.splitlines()) == 1, err
 
 
 def test_experiments_curve_of_seeds_evaluated_at_different_steps_and_the_summary_table(tmp_path):
@@ -693,12 +755,43 @@ def test_c2rl_minus_cvrl_is_one_row_per_beta_never_betas_pooled(tmp_path):
     dirs = sorted(tmp_path.iterdir())
     cvrl = runs[("cvrl", None)]
     for table, prefix in ((experiments.comparison_table(dirs), "| walker_walk | standard |"),
-                          (experiments.horizon_table(dirs, [200]), "| walker_walk | standard | 200 |")):
+                          (experiments.horizon_table(dirs, [200]).split("\n\n")[1], "| walker_walk | standard | 200 |")):
         rows = [l for l in table.splitlines() if l.startswith(prefix) and "3, 3" in l]
         assert len(rows) == 2, table
         for beta in (0.0, 1.5):
             row = next(l for l in rows if l.startswith(f"{prefix} {beta:g} | 3, 3 |"))
             assert experiments.difference_cells(runs[("c2rl", beta)], cvrl) in row
+    ablation = experiments.horizon_table(dirs, [200]).split("\n\n")[-1].splitlines()  # β ≠ 0 against β = 0
+    assert "β − (β = 0) score" in ablation[0] and len(ablation) == 3, ablation
+    assert ablation[2].startswith("| walker_walk | standard | 200 | 1.5 | 3, 3 |")
+    assert experiments.difference_cells(runs[("c2rl", 1.5)], runs[("c2rl", 0.0)], ("β=1.5", "β=0")) in ablation[2]
+    assert "β=1.5 ahead" in ablation[2]
+
+
+def test_beta_response_is_the_score_against_beta_with_cvrl_as_a_band(tmp_path, capsys):
+    """Fig. 5c's numbers: per β the mean score over seeds and its 95% t-interval; CVRL's mean and
+    interval; the PNG through summary --response, which needs --horizons."""
+    runs = {("c2rl", 0.0): [0.0, 1.0, 2.0], ("c2rl", 3.0): [10.0, 30.0, 20.0], ("c2rl", 1.5): [100.0, 101.0, 103.0],
+            ("cvrl", None): [50.0, 52.0, 53.0]}
+    for (method, beta), values in runs.items():
+        for seed, v in enumerate(values):
+            cfg = {"task": "walker_walk", "method": method, "seed": seed, "steps": 200, "background": "natural",
+                   **({"beta": beta} if beta is not None else {})}
+            write_run(tmp_path / f"{method}{beta}_{seed}", cfg, [{"env_steps": s, "eval_return": v} for s in (0, 100, 200)])
+    dirs = sorted(tmp_path.iterdir())
+    r = experiments.response_points(experiments.horizon_groups(dirs, [200]), "walker_walk", "natural", 200)
+    assert r["betas"] == [0.0, 1.5, 3.0]
+    assert r["means"] == pytest.approx([1.0, 101 + 1 / 3, 20.0])
+    ci = experiments.mean_ci(runs[("c2rl", 3.0)])
+    assert r["half"][2] == pytest.approx(20.0 - ci[0]) and r["half"][2] == pytest.approx(ci[1] - 20.0)
+    assert r["cvrl"] == pytest.approx((155 / 3, *experiments.mean_ci(runs[("cvrl", None)])))
+    assert math.isnan(r["random"])
+    out = tmp_path.parent / f"{tmp_path.name}-beta.png"
+    assert experiments.main(["summary", *map(str, dirs), "--horizons", "100", "200", "--response", str(out)]) == 0
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    out.unlink()
+    assert experiments.main(["summary", *map(str, dirs), "--response", str(out)]) == 2
+    assert "give --horizons" in capsys.readouterr().err and not out.exists()
 
 
 def test_horizon_table_takes_each_run_as_it_stood_at_each_horizon(tmp_path):
@@ -871,7 +964,7 @@ def test_analyze_a_run_that_never_trained_uses_the_range_of_its_episodes(tmp_pat
     logdir = str(tmp_path / "run")
     train(cfg, logdir)
     assert not math.isfinite(c2rl.load_checkpoint(logdir)["return_range"][0])  # no batch was sampled
-    r = experiments.analyze(Path(logdir), None)
+    r = experiments.analyze(Path(logdir), None)["sets"]["stored"]
     assert r["episodes"] >= 2 and r["bins"] > 1 and r["positive"]["pairs"] > 0
 
 
