@@ -3,9 +3,11 @@
     python experiments.py plot RUN_DIR... [--out curves.png] [--metric NAME...] [--random]
         evaluation return (or any logged column) vs env steps, mean ± std over seeds, one line
         per task/method/β (Fig. 3-5); random actions on the same episodes beside them
-    python experiments.py analyze RUN_DIR
+    python experiments.py analyze RUN_DIR... [--played 10] [--table eq15.md]
         Eq. 15: cosine similarity of posterior latent states for DSCL positive pairs (same
-        discretized limited return, different episodes) and negative pairs (Fig. 5a); table + PNG
+        discretized limited return, different episodes) and negative pairs (Fig. 5a), on a run's
+        stored episodes and on episodes its final agent plays on the held-out and training videos;
+        a PNG per run, the positive − negative gap per arm over seeds and against CVRL
     python experiments.py similarity [--task walker_walk --episodes 20 --updates 300]
         offline Fig. 5a: one fixed dataset, the world model alone trained with C2RL and with CVRL
         from the same seed, both similarity pairs side by side
@@ -13,11 +15,13 @@
         uniform random actions or a constant action on the run's own evaluation episodes (same seeds, same initial
         states), beside the run's evaluations: is a flat run a constant action?
     python experiments.py summary RUN_DIR... [--out summary.md] [--horizons 100000 ...] [--profile P.png] [--random]
+                                  [--response beta.png]
         the tables a sweep writes, for any run directories: score (mean of the last three
         evaluations) mean ± std and 95% interval over seeds, C2RL − CVRL, one row per run; over
         two or more tasks the interquartile mean of normalised scores with a stratified-bootstrap
         interval and the performance profile; each method as it stood at each horizon; random
-        actions on the runs' own episodes and published 100k scores beside them; what each run's
+        actions on the runs' own episodes and published 100k scores beside them; each β against
+        CVRL and against β = 0; the score against β at each horizon (Fig. 5c); what each run's
         actor and reward head did between the horizons, from its training rows
     python experiments.py publish RUN_DIR... --to ROOT
         a run's record for docs/: config.json, run.json and the rows of metrics.jsonl that its
