@@ -469,7 +469,8 @@ def played_episodes(ckpt: dict, episodes: int) -> dict:
     threads) -> {row name: [episodes]}: "eval_return" on the held-out videos and, for the natural
     background, "eval_return_train" on the training videos: the same policy on both, so a gap
     between them is the videos', not the policy's."""
-    cfg = c2rl.dataclasses.replace(c2rl.Config(**ckpt["config"]), device="cpu", eval_train_videos=True)
+    cfg = c2rl.Config(**ckpt["config"])
+    cfg = c2rl.dataclasses.replace(cfg, device="cpu", eval_train_videos=cfg.background == "natural")
     run = c2rl.make_run(cfg, quiet=True)
     run.agent.load_state_dict(ckpt["agent"])
     run.agent.eval()

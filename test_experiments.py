@@ -436,6 +436,13 @@ def test_analyze_a_tiny_run_gives_finite_similarities_for_both_pair_kinds(tmp_pa
         assert r[kind]["pairs"] > 0 and math.isfinite(r[kind]["mean"]) and math.isfinite(r[kind]["std"])
     assert r["gap"] == r["positive"]["mean"] - r["negative"]["mean"]
     assert (tmp_path / "sim.png").exists()
+    ckpt = c2rl.load_checkpoint(logdir)  # the episodes it plays are its trained agent's, every time alike
+    actions = lambda c: np.concatenate([ep["action"] for ep in experiments.played_episodes(c, 1)["eval_return"]])
+    trained = actions(ckpt)
+    np.testing.assert_array_equal(actions(ckpt), trained)
+    torch.manual_seed(123)
+    other = c2rl.Agent(c2rl.Config(**ckpt["config"]), ckpt["action_dim"]).state_dict()
+    assert not np.allclose(actions({**ckpt, "agent": other}), trained)
 
 
 def test_analyze_plays_the_final_agent_on_the_runs_own_evaluation_episodes_of_both_videos(tmp_path):
