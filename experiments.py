@@ -530,8 +530,9 @@ def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, see
 def analysis_table(results: list[dict]) -> str:
     """analyze() of several runs as markdown: one row per run and episode set, then per task and set
     over seeds each arm's positive − negative gap (mean ± std, 95% t-interval), then each C2RL arm's
-    gap against CVRL's (95% Welch): does DSCL draw same-return states closer than other states, more
-    than CVRL does, on the videos it trained on and on the held-out ones?"""
+    gap against CVRL's and each β ≠ 0 against β = 0's (95% Welch): does DSCL draw same-return states
+    closer than other states, more than CVRL does and more with β, on the videos it trained on and
+    on the held-out ones?"""
     lines = ["| run | set | episodes | bins | positive | negative | positive − negative |", "|-|-|-|-|-|-|-|"]
     gaps = defaultdict(list)  # (task, background, set, method, β) -> gaps over seeds
     for r in results:
@@ -552,13 +553,15 @@ def analysis_table(results: list[dict]) -> str:
         x = np.array(gaps[key])
         spread = f"{x[0]:.3f}" if len(x) == 1 else f"{x.mean():.3f} ± {x.std():.3f}"
         lines.append(f"| {key[0]} | {key[1]} | {EPISODE_SETS[key[2]]} | {arm(key)} | {len(x)} | {spread} | {ci(x)} |")
-    lines += ["", "| task | background | set | arm | seeds (arm, CVRL) | its gap − CVRL's | 95% CI | reading |",
-              "|-|-|-|-|-|-|-|-|"]
-    for key in sorted(gaps, key=order):
-        cvrl = gaps.get((*key[:3], "cvrl", None), [])
-        if key[3] != "cvrl" and len(gaps[key]) > 1 and len(cvrl) > 1:
-            lines.append(f"| {key[0]} | {key[1]} | {EPISODE_SETS[key[2]]} | {arm(key)} | {len(gaps[key])}, "
-                         f"{len(cvrl)} | {difference_cells(gaps[key], cvrl, (arm(key), 'cvrl'), 3)} |")
+    for reference, name in ((("cvrl", None), "CVRL"), (("c2rl", 0.0), "β = 0")):  # against CVRL, against DSCL off
+        lines += ["", f"| task | background | set | arm | seeds (arm, {name}) | its gap − {name}'s | 95% CI | reading |",
+                  "|-|-|-|-|-|-|-|-|"]
+        for key in sorted(gaps, key=order):
+            other = gaps.get((*key[:3], *reference), [])
+            if key[3] == "c2rl" and key[3:] != reference and len(gaps[key]) > 1 and len(other) > 1:
+                names = (arm(key), arm((*key[:3], *reference)))
+                lines.append(f"| {key[0]} | {key[1]} | {EPISODE_SETS[key[2]]} | {arm(key)} | {len(gaps[key])}, "
+                             f"{len(other)} | {difference_cells(gaps[key], other, names, 3)} |")
     return without_empty_tables("\n".join(lines))
 
 

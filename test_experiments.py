@@ -488,8 +488,13 @@ def test_eq15_gap_per_arm_over_seeds_and_each_c2rl_arm_against_cvrl():
     assert against.endswith(experiments.difference_cells(gaps[("c2rl", 1.5)], gaps[("cvrl", None)],
                                                          ("c2rl β=1.5", "cvrl"), 3) + " |")
     assert "c2rl β=1.5 ahead" in against  # 0.12 ± 0.02 against 0.01 ± 0.01
+    ablation = lines[next(i for i, l in enumerate(lines) if "its gap − β = 0's" in l) + 2:]  # against DSCL off
+    assert [l.split(" | ")[3] for l in ablation] == ["c2rl β=1.5", "c2rl β=1.5"]  # never β = 0 against itself
+    assert ablation[0].startswith(f"| walker_walk | natural | {stored} | c2rl β=1.5 | 3, 3 |")
+    assert ablation[0].endswith(experiments.difference_cells(gaps[("c2rl", 1.5)], gaps[("c2rl", 0.0)],
+                                                             ("c2rl β=1.5", "c2rl β=0"), 3) + " |")
     one_seed = experiments.analysis_table(results[:1])  # nothing to compare: no table of differences
-    assert "gap − CVRL's" not in one_seed and "| c2rl β=1.5 | 1 | 0.100 | - |" in one_seed
+    assert "gap − CVRL's" not in one_seed and "gap − β = 0's" not in one_seed and "| c2rl β=1.5 | 1 | 0.100 | - |" in one_seed
 
 
 def test_analyze_of_several_runs_refuses_one_out_and_runs_of_one_name(tmp_path, capsys):
