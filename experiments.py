@@ -27,6 +27,9 @@
         a run's record for docs/: config.json, run.json and the rows of metrics.jsonl that its
         latest checkpoint covers (rows a resume never writes again) in ROOT/<run>/, never episodes
         or checkpoints; a record there is lengthened, never replaced
+    python experiments.py keep RUN_DIR... --at 100000 --to ROOT [--watch 20]
+        a copy of each run as it stands at a horizon (checkpoint and rows copied, episodes
+        hard-linked), so analyze can measure it there after a longer sweep carries it on
     python experiments.py sweep --tasks T... --methods c2rl cvrl --betas 0 0.5 1.5 3 --seeds 0 1 2
                                 [--parallel N | --ray ADDRESS|local] [--logdir ROOT] [c2rl.py flags]
         the grid, one run directory each; finished runs are skipped, interrupted ones resumed;
@@ -38,11 +41,13 @@ import argparse
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import textwrap
 import threading
+import time
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -263,6 +268,65 @@ def publish(run_dirs: list[Path], root: Path) -> list[dict]:
     return done
 
 
+def keep(run_dir: Path, at: int, root: Path) -> str:
+    """A copy of a run as it stands at `at` env steps, in root/<run name>: its checkpoint,
+    config.json, run.json and rows copied, its episodes hard-linked (written once, never changed;
+    copied where a link cannot be made) — for analyze at `at` after the run has been carried on.
+    Made only while the run's last row is its evaluation at `at` (a run finished there), checked
+    again on the copy's checkpoint; one already there is left as it is -> what was done, a line."""
+    run_dir, out = Path(run_dir), Path(root) / Path(run_dir).name
+    if out.exists():
+        return f"{run_dir.name}: kept already"
+    if not run_dir.exists():
+        return f"{run_dir.name}: not at {at} env steps (not started)"
+    run = read_run(run_dir)
+    last = run["rows"][-1] if run["rows"] else {}
+    if last.get("env_steps") != at or "eval_return" not in last:
+        return f"{run_dir.name}: not at {at} env steps (its last row is at {run['env_steps']})"
+    tmp = Path(root) / f".{run_dir.name}.keeping"
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "episodes").mkdir(parents=True)
+    (tmp / "checkpoints").mkdir()
+    for name in ("checkpoints/latest.pt", *RECORD, "metrics.jsonl"):
+        if (run_dir / name).exists():
+            shutil.copy2(run_dir / name, tmp / name)
+    for _, episode in rundir.episode_files(run_dir / "episodes"):
+        try:
+            os.link(episode, tmp / "episodes" / episode.name)
+        except OSError:  # another file system
+            shutil.copy2(episode, tmp / "episodes" / episode.name)
+    steps = c2rl.load_checkpoint(tmp, prefix="")["counters"]["env_steps"]
+    if steps != at or read_run(tmp)["env_steps"] != at:  # the run moved on while it was copied
+        shutil.rmtree(tmp)
+        return f"{run_dir.name}: moved past {at} env steps while it was copied; not kept"
+    tmp.rename(out)
+    return f"{run_dir.name}: kept as it stood at {at} env steps, in {out}"
+
+
+def keep_all(run_dirs: list[Path], at: int, root: Path, watch: float = 0.0, say=print):
+    """keep() of each run, the root checked first; with `watch` > 0, again every `watch` seconds
+    until each run is kept or has moved past `at` (a run directory not there yet is waited for)."""
+    rundir.check_outside_runs(Path(root) / "copy", f"--to {root}")
+    for d in run_dirs:
+        if not watch or Path(d).exists():
+            read_run(d)
+    Path(root).mkdir(parents=True, exist_ok=True)
+    pending = list(map(Path, run_dirs))
+    while pending:
+        for d in list(pending):
+            said = keep(d, at, root)
+            if not said.startswith(f"{d.name}: not at") or not watch:
+                pending.remove(d)
+                say(said)
+            elif d.exists() and read_run(d)["env_steps"] > at:
+                pending.remove(d)
+                say(f"{d.name}: moved past {at} env steps before it could be kept")
+        if pending and not watch:
+            break
+        if pending:
+            time.sleep(watch)
+
+
 # --- whether a run repeated another -----------------------------------------------------------
 
 CLOCK = ("wall_s", "fps", "collect_s", "train_s", "eval_s")  # a row's clock readings: never the same twice
@@ -401,8 +465,8 @@ def random_beside(runs: list[dict]) -> list[dict]:
 def encode_episodes(agent, cfg, episodes: list[dict], r_low: float, r_high: float):
     """Posterior latent states of whole episodes -> z [N, F], DSCL bins [N], episode ids [N].
 
-    z_t = [E q(s_t | h_t, e_t), h_t]: the posterior mean rather than a sample, so the similarity
-    does not depend on sampling noise."""
+    z_t = [E q(s_t | h_t, e_t), h_t]: the posterior mean rather than a sample; h_t follows the
+    sampled states, as in training, so z depends on torch's generator (analyze seeds it)."""
     feats, bins, ids = [], [], []
     with torch.no_grad():
         for i, ep in enumerate(episodes):
@@ -515,7 +579,9 @@ def analyze(run_dir: Path, out: Path | None = None, max_episodes: int = 100, see
         low, high = return_range.low, return_range.high
     result, sims_by_set = {"run": str(run_dir), "config": ckpt["config"], "sets": {}}, {}
     for name, episodes in sets.items():
-        z, bins, ids = encode_episodes(agent, cfg, episodes, low, high)
+        with torch.random.fork_rng(devices=[]):  # h_t follows the sampled s_t: each set's draws from `seed`
+            torch.manual_seed(seed)
+            z, bins, ids = encode_episodes(agent, cfg, episodes, low, high)
         sims_by_set[name] = pair_similarities(z, bins, ids, np.random.default_rng(seed))
         summary = summarize(sims_by_set[name])
         result["sets"][name] = {"episodes": len(episodes), "bins": int(len(np.unique(bins))), **summary,
@@ -1497,6 +1563,13 @@ def build_parser() -> argparse.ArgumentParser:
                                        "never replaced)")
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--to", required=True, metavar="ROOT", help="directory of the published records, e.g. docs/results/X")
+    p = sub.add_parser("keep", help="a copy of each run as it stands at --at env steps (its checkpoint, rows, "
+                                    "episodes linked), for analyze there after the run is carried on")
+    p.add_argument("runs", nargs="+", help="run directories")
+    p.add_argument("--at", type=int, required=True, metavar="STEPS", help="the env steps a run must stand at")
+    p.add_argument("--to", required=True, metavar="ROOT", help="directory of the copies, outside every run")
+    p.add_argument("--watch", type=float, default=0.0, metavar="SECONDS",
+                   help="look again every SECONDS until each run is kept or has moved past --at")
     p = sub.add_parser("agree", help="how far two records of one run agree, row by row, timings aside: "
                                      "exit 0 when every row compared does, 1 naming the first that does not")
     p.add_argument("runs", nargs=2, metavar="RUN", help="two run directories (or published records)")
@@ -1570,6 +1643,11 @@ def main(argv=None) -> int:
         elif args.command == "publish":
             for r in publish([Path(d) for d in args.runs], Path(args.to)):
                 print(f"published {r['dir']}: {r['rows']} rows, to {r['env_steps']} env steps")
+        elif args.command == "keep":
+            if args.at < 1 or args.watch < 0:
+                raise ValueError("--at must be env steps >= 1 and --watch seconds >= 0")
+            keep_all([Path(d) for d in args.runs], args.at, Path(args.to), args.watch,
+                     lambda line: print(line, flush=True))
         elif args.command == "agree":
             a, b = map(Path, args.runs)
             r = agreement(a, b)

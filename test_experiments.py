@@ -460,6 +460,7 @@ def test_analyze_plays_the_final_agent_on_the_runs_own_evaluation_episodes_of_bo
         np.testing.assert_allclose(returns.mean(1), [r[name] for r in rows], rtol=1e-5)
     r = experiments.analyze(tmp_path / "run", None, played=2)
     assert list(r["sets"]) == list(experiments.EPISODE_SETS)
+    assert r["sets"]["stored"] == experiments.analyze(tmp_path / "run", None)["sets"]["stored"]  # a set alone
     assert [r["sets"][k]["episodes"] for k in ("eval_return", "eval_return_train")] == [2, 2]
 
 
@@ -1040,6 +1041,38 @@ def test_a_sweep_given_more_steps_carries_its_finished_runs_on_to_the_rows_of_on
     assert r["ran"] == [run.name] and r["failed"] == []
     assert c2rl.load_checkpoint(run)["counters"]["env_steps"] == 600 and rows_without_wall(run) == uninterrupted
     assert experiments.sweep(["reacher_easy"], ["c2rl"], [1.5], [0], tmp_path, flags, quiet=True)["ran"] == []
+
+
+def test_keep_holds_a_run_as_it_stood_at_a_horizon_after_the_run_is_carried_on(tmp_path, capsys):
+    """A run finished at 400 env steps is kept; carried on to 600, the copy still holds the 400
+    checkpoint, rows and episodes, and analyze measures the same on it as on the run at 400."""
+    cfg = tiny_cfg(tmp_path, **{**INTERRUPT_RUN, "steps": 400})
+    run, kept = tmp_path / "runs" / "run", tmp_path / "at400"
+    train(cfg, run)
+    before = experiments.analyze(run, None, max_episodes=3)["sets"]
+    assert experiments.main(["keep", str(run), "--at", "600", "--to", str(kept)]) == 0  # not there
+    assert "not at 600 env steps" in capsys.readouterr().out and not (kept / "run").exists()
+    assert experiments.main(["keep", str(run), "--at", "400", "--to", str(kept)]) == 0
+    assert "kept as it stood at 400" in capsys.readouterr().out
+    episodes = sorted(p.name for p in (kept / "run" / "episodes").iterdir())
+    train(c2rl.dataclasses.replace(cfg, steps=600), run, resume=True)
+    assert c2rl.load_checkpoint(run)["counters"]["env_steps"] == 600
+    assert c2rl.load_checkpoint(kept / "run")["counters"]["env_steps"] == 400
+    assert experiments.read_run(kept / "run")["env_steps"] == 400
+    assert sorted(p.name for p in (kept / "run" / "episodes").iterdir()) == episodes
+    assert experiments.analyze(kept / "run", None, max_episodes=3)["sets"] == {**before}
+    assert experiments.main(["keep", str(run), "--at", "400", "--to", str(kept)]) == 0  # never replaced
+    assert "kept already" in capsys.readouterr().out
+    assert c2rl.load_checkpoint(kept / "run")["counters"]["env_steps"] == 400
+    said, later = [], tmp_path / "runs" / "later"
+    sleep = lambda seconds: shutil.copytree(kept / "run", later, dirs_exist_ok=True)  # a run that starts later
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(experiments.time, "sleep", sleep)
+        experiments.keep_all([run, later], 400, tmp_path / "late", watch=1, say=said.append)  # watching
+    assert said == ["run: moved past 400 env steps before it could be kept",
+                    f"later: kept as it stood at 400 env steps, in {tmp_path / 'late' / 'later'}"]
+    assert experiments.main(["keep", str(run), "--at", "400", "--to", str(run / "kept")]) == 2
+    assert "lies in the run directory" in capsys.readouterr().err
 
 
 def test_sweep_through_a_real_local_ray_instance(tmp_path):
