@@ -612,13 +612,12 @@ def analysis_table(results: list[dict]) -> str:
                 gaps[(task, cfg.get("background", "standard"), name, method, beta)].append(s["gap"])
     arm = lambda key: "cvrl" if key[3] == "cvrl" else f"c2rl β={key[4]:g}"
     order = lambda k: (k[0], k[1], list(EPISODE_SETS).index(k[2]), k[3] != "cvrl", k[4] or 0.0)
-    ci = lambda x: "[{:.3f}, {:.3f}]".format(*mean_ci(x)) if len(x) > 1 else "-"
     lines += ["", "| task | background | set | arm | seeds | positive − negative, mean ± std | 95% CI |",
               "|-|-|-|-|-|-|-|"]
     for key in sorted(gaps, key=order):
-        x = np.array(gaps[key])
-        spread = f"{x[0]:.3f}" if len(x) == 1 else f"{x.mean():.3f} ± {x.std():.3f}"
-        lines.append(f"| {key[0]} | {key[1]} | {EPISODE_SETS[key[2]]} | {arm(key)} | {len(x)} | {spread} | {ci(x)} |")
+        x = gaps[key]
+        lines.append(f"| {key[0]} | {key[1]} | {EPISODE_SETS[key[2]]} | {arm(key)} | {len(x)} | {mean_std(x, 3)} | "
+                     f"{ci_cell(x, 3)} |")
     for reference, name in ((("cvrl", None), "CVRL"), (("c2rl", 0.0), "β = 0")):  # against CVRL, against DSCL off
         lines += ["", f"| task | background | set | arm | seeds (arm, {name}) | its gap − {name}'s | 95% CI | reading |",
                   "|-|-|-|-|-|-|-|-|"]
@@ -976,13 +975,18 @@ def mean_ci(x, level: float = 0.95) -> tuple[float, float]:
     return float(x.mean() - half), float(x.mean() + half)
 
 
-def mean_std(x) -> str:
+def mean_std(x, digits: int = 1) -> str:
     """Values over seeds as "mean ± std" (ddof 0); one value alone, with no spread to give ("± 0.0"
     would read as seeds that agree); "-" where any is missing."""
     x = np.asarray(x, float)
     if not len(x) or not np.all(np.isfinite(x)):
         return "-"
-    return f"{x[0]:.1f}" if len(x) == 1 else f"{x.mean():.1f} ± {x.std():.1f}"
+    return f"{x[0]:.{digits}f}" if len(x) == 1 else f"{x.mean():.{digits}f} ± {x.std():.{digits}f}"
+
+
+def ci_cell(x, digits: int = 1) -> str:
+    """The 95% t-interval of the mean over seeds as "[low, high]"; "-" for fewer than two."""
+    return "[{0:.{2}f}, {1:.{2}f}]".format(*mean_ci(x), digits) if len(x) > 1 else "-"
 
 
 def summary_table(run_dirs: list[Path]) -> str:
@@ -996,7 +1000,7 @@ def summary_table(run_dirs: list[Path]) -> str:
     for key in sorted(groups, key=str):
         runs = groups[key]
         scores = [score(r["returns"]) for r in runs]
-        ci = "[{:.1f}, {:.1f}]".format(*mean_ci(scores)) if len(scores) > 1 else "-"
+        ci = ci_cell(scores)
         train = [score(r["returns_train"]) for r in runs]
         steps = min(int(r["steps"][-1]) for r in runs)
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {'-' if key[3] is None else f'{key[3]:g}'} | {len(runs)} | "
@@ -1205,7 +1209,7 @@ def evidence_table(run_dirs: list[Path], random: dict | None = None) -> str:
     for key in sorted(groups, key=str):
         runs = sorted(groups[key], key=lambda r: r["config"].get("seed", 0))
         scores = [score(r["returns"]) for r in runs]
-        ci = "[{:.1f}, {:.1f}]".format(*mean_ci(scores)) if len(scores) > 1 else "-"
+        ci = ci_cell(scores)
         chance = [x for x in (random_score(random, r) for r in runs) if np.isfinite(x)]
         (dreamer, dreamer_std), curl = ANCHORS_100K.get(key[0], ((None, None), None))
         anchors = (f"{dreamer} ± {dreamer_std} | {curl}" if key[1] == "standard" and dreamer is not None else "- | -")
@@ -1252,7 +1256,6 @@ def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) ->
     random actions on the same episodes; then C2RL − CVRL of both with Welch intervals, one row per
     C2RL β, and each β ≠ 0 against β = 0 (DSCL off: the paper's ablation) the same way."""
     groups = horizon_groups(run_dirs, horizons, random)
-    ci = lambda x: "[{:.1f}, {:.1f}]".format(*mean_ci(x)) if len(x) > 1 else "-"
     lines = ["| task | background | env steps | method | seeds | score (last 3) | 95% CI | data efficiency (mean of "
              "evaluations) | 95% CI | training videos − held-out score | random actions, same episodes |",
              "|-|-|-|-|-|-|-|-|-|-|-|"]
@@ -1262,7 +1265,7 @@ def horizon_table(run_dirs: list[Path], horizons, random: dict | None = None) ->
         gaps = [p["score_train"] - p["score"] for p in points]
         beta = "" if key[3] is None else f" β={key[3]:g}"
         lines.append(f"| {key[0]} | {key[1]} | {key[4]} | {key[2]}{beta} | {len(points)} | {mean_std(values['score'])} | "
-                     f"{ci(values['score'])} | {mean_std(values['efficiency'])} | {ci(values['efficiency'])} | "
+                     f"{ci_cell(values['score'])} | {mean_std(values['efficiency'])} | {ci_cell(values['efficiency'])} | "
                      f"{mean_std(gaps)} | {mean_std([p['score_random'] for p in points])} |")
     lines += ["", "| task | background | env steps | C2RL's β | seeds (C2RL, CVRL) | C2RL − CVRL score | 95% CI | "
               "reading | C2RL − CVRL data efficiency | 95% CI | reading |", "|-|-|-|-|-|-|-|-|-|-|-|"]
