@@ -1311,7 +1311,7 @@ def response_figure(run_dirs: list[Path], horizons, out: Path, random: dict | No
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    groups = horizon_groups(unique_runs(run_dirs)[0], horizons, random)
+    groups = horizon_groups(run_dirs, horizons, random)  # each run once: the caller's unique_runs
     panels = sorted({(k[0], k[1]) for k in groups if k[2] == "c2rl"})
     if not panels:
         raise ValueError("--response: no C2RL run has been evaluated at a horizon of --horizons yet")
