@@ -1370,18 +1370,27 @@ def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = Non
     share of imagined actions beyond |a| > 0.99, the share of collected actions beyond it, the reward
     head's squared error on the training batches (2 (loss_reward − ½ log 2π): the loss is the
     unit-variance Gaussian's negative log-likelihood), and of its evaluations in the window the
-    held-out score's lead over random actions on the same episodes (given `random`, random_curves)
-    and the training videos' lead over the held-out video; a window not yet reached ends at the
-    run's last row, marked "so far". Then, per run, edge_note. Runs without training rows are left out."""
+    held-out score's lead over random actions on the same episodes (given `random`, random_curves),
+    the training videos' lead over the held-out video, and the lead of the episodes it collected
+    after its first update (the actor's samples plus exploration noise, on training videos) over
+    its training-video evaluations after that update (its mode tanh(μ)): a mode far below its samples
+    is a policy the evaluations do not show. A window not yet reached ends at the run's last row, marked "so far".
+    Then, per run, edge_note. Runs without training rows are left out."""
     lines = [f"| run | env steps | actor \\|tanh μ\\| (range) | rows at the edge (≥ {EDGE}) | imagined actions beyond "
              "\\|a\\| > 0.99 (least) | collected actions beyond \\|a\\| > 0.99 | reward head's squared error | "
-             "held-out − random actions (mean over evaluations) | training videos − held-out |",
-             "|-|-|-|-|-|-|-|-|-|"]
+             "held-out − random actions (mean over evaluations) | training videos − held-out | "
+             "collected − training videos (samples with noise − mode, means) |",
+             "|-|-|-|-|-|-|-|-|-|-|"]
     notes = []
     column = lambda run, name, low, high: (lambda s, v: v[(s > low) & (s <= high)])(*run["curves"][name])
-    for run in (read_run(d, ("actor_abs_mode", "actor_saturated", "action_saturated", "loss_reward")) for d in run_dirs):
+    for run in (read_run(d, ("actor_abs_mode", "actor_saturated", "action_saturated", "loss_reward", "train_return"))
+                for d in run_dirs):
         if not len(run["curves"]["actor_abs_mode"][1]):
             continue
+        first_update = run["curves"]["actor_abs_mode"][0][0]
+        episode_steps, episode_returns = run["curves"]["train_return"]
+        by_agent = episode_steps > first_update  # the episodes before it are the random seed episodes
+        agent_steps, agent_returns = episode_steps[by_agent], episode_returns[by_agent]
         ends = sorted(horizons) or [run["config"].get("steps", run["env_steps"])]
         chance = None if random is None or run["dir"] not in random else np.asarray(random[run["dir"]], float)
         for low, high in zip([-1, *ends], ends):
@@ -1394,11 +1403,16 @@ def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = Non
             held, train = run["returns"][evals], run["returns_train"][evals]
             lead = lambda x, word: f"{x.mean():+.1f} ({int((x < 0).sum())} of {len(x)} {word})" if len(x) and np.all(np.isfinite(x)) else "-"
             rand = chance[evals[:len(chance)]] if chance is not None else np.array([])  # random_curves: a prefix
+            collected_returns = agent_returns[(agent_steps > low) & (agent_steps <= high)]
+            trained_mode = run["returns_train"][evals & (run["steps"] >= first_update)]  # evaluated after an update
+            sampled_lead = (f"{collected_returns.mean() - trained_mode.mean():+.1f}" if len(collected_returns)
+                            and len(trained_mode) and np.all(np.isfinite(trained_mode)) else "-")
             cells = [f"{modes.min():.2f}–{modes.max():.2f}" if len(modes) else "-",
                      f"{int((modes >= EDGE).sum())} of {len(modes)}" if len(modes) else "-",
                      f"{least.min():.2f}" if len(least) else "-", f"{collected.mean():.2f}" if len(collected) else "-",
                      f"{2 * (reward - 0.5 * math.log(2 * math.pi)).mean():.3f}" if len(reward) else "-",
-                     lead(held - rand, "below") if len(rand) == len(held) else "-", lead(train - held, "behind")]
+                     lead(held - rand, "below") if len(rand) == len(held) else "-", lead(train - held, "behind"),
+                     sampled_lead]
             window = f"{steps_label(max(low, 0))}–{steps_label(end)}" + (" (so far)" if end < high else "")
             lines.append(f"| {run['dir'].name} | {window} | " + " | ".join(cells) + " |")
         notes.append(edge_note(run))
