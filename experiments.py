@@ -1366,7 +1366,9 @@ def edge_note(run: dict) -> str:
 
 def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = None) -> str:
     """What each run did between successive `horizons` (without them, from 0 to its --steps), from
-    its training rows: its actor's |tanh μ| (actor_abs_mode: range, rows at the edge), the least
+    its training rows: its actor's |tanh μ| (actor_abs_mode: range, rows at the edge), its σ (the
+    window's first and last row: shrinking as the actor settles, or growing until its samples are
+    random signs), the least
     share of imagined actions beyond |a| > 0.99, the share of collected actions beyond it, the reward
     head's squared error on the training batches (2 (loss_reward − ½ log 2π): the loss is the
     unit-variance Gaussian's negative log-likelihood), and of its evaluations in the window the
@@ -1376,15 +1378,16 @@ def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = Non
     its training-video evaluations after that update (its mode tanh(μ)): a mode far below its samples
     is a policy the evaluations do not show. A window not yet reached ends at the run's last row, marked "so far".
     Then, per run, edge_note. Runs without training rows are left out."""
-    lines = [f"| run | env steps | actor \\|tanh μ\\| (range) | rows at the edge (≥ {EDGE}) | imagined actions beyond "
+    lines = [f"| run | env steps | actor \\|tanh μ\\| (range) | rows at the edge (≥ {EDGE}) | actor σ (first → last) | "
+             "imagined actions beyond "
              "\\|a\\| > 0.99 (least) | collected actions beyond \\|a\\| > 0.99 | reward head's squared error | "
              "held-out − random actions (mean over evaluations) | training videos − held-out | "
              "collected − training videos (samples with noise − mode, means) |",
-             "|-|-|-|-|-|-|-|-|-|-|"]
+             "|-|-|-|-|-|-|-|-|-|-|-|"]
     notes = []
     column = lambda run, name, low, high: (lambda s, v: v[(s > low) & (s <= high)])(*run["curves"][name])
-    for run in (read_run(d, ("actor_abs_mode", "actor_saturated", "action_saturated", "loss_reward", "train_return"))
-                for d in run_dirs):
+    for run in (read_run(d, ("actor_abs_mode", "actor_std", "actor_saturated", "action_saturated", "loss_reward",
+                             "train_return")) for d in run_dirs):
         if not len(run["curves"]["actor_abs_mode"][1]):
             continue
         first_update = run["curves"]["actor_abs_mode"][0][0]
@@ -1398,6 +1401,7 @@ def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = Non
                 break
             end = min(high, run["env_steps"])
             modes, least = column(run, "actor_abs_mode", low, high), column(run, "actor_saturated", low, high)
+            sigmas = column(run, "actor_std", low, high)
             collected, reward = column(run, "action_saturated", low, high), column(run, "loss_reward", low, high)
             evals = (run["steps"] > low) & (run["steps"] <= high)
             held, train = run["returns"][evals], run["returns_train"][evals]
@@ -1409,6 +1413,7 @@ def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = Non
                             and len(trained_mode) and np.all(np.isfinite(trained_mode)) else "-")
             cells = [f"{modes.min():.2f}–{modes.max():.2f}" if len(modes) else "-",
                      f"{int((modes >= EDGE).sum())} of {len(modes)}" if len(modes) else "-",
+                     f"{sigmas[0]:.2g} → {sigmas[-1]:.2g}" if len(sigmas) else "-",
                      f"{least.min():.2f}" if len(least) else "-", f"{collected.mean():.2f}" if len(collected) else "-",
                      f"{2 * (reward - 0.5 * math.log(2 * math.pi)).mean():.3f}" if len(reward) else "-",
                      lead(held - rand, "below") if len(rand) == len(held) else "-", lead(train - held, "behind"),

@@ -843,6 +843,7 @@ def test_behaviour_table_says_what_each_run_did_window_by_window(tmp_path):
     # evaluations every 100 env steps to 600, a training phase's row between each two
     half_log_2pi = 0.5 * math.log(2 * math.pi)
     modes, errors = [0.5, 0.97, 0.99, 0.96, 0.6, 0.4], [0.4, 0.2, 0.2, 0.1, 0.1, 0.1]
+    sigmas = [5.0, 3.0, 0.5, 8.0, 30.0, 12.0]  # the actor's σ
     held_out = [10.0, 20, 30, 40, 50, 60, 70]
     ahead = [0.0, 5, -5, 10, 10, 10, 10]  # the training videos' lead over the held-out video
     collected = [30.0, 40, 50, 90, 70, 80]  # the episodes collected after each training phase
@@ -850,7 +851,8 @@ def test_behaviour_table_says_what_each_run_did_window_by_window(tmp_path):
     for i, v in enumerate(held_out):
         rows.append({"env_steps": 100 * i, "eval_return": v, "eval_return_train": v + ahead[i]})
         if i < len(modes):
-            rows.append({"env_steps": 100 * i + 50, "actor_abs_mode": modes[i], "actor_saturated": modes[i] / 2,
+            rows.append({"env_steps": 100 * i + 50, "actor_abs_mode": modes[i], "actor_std": sigmas[i],
+                         "actor_saturated": modes[i] / 2,
                          "loss_reward": half_log_2pi + errors[i] / 2, "action_saturated": 0.1 * i})
             rows.append({"env_steps": 100 * i + 75, "train_return": collected[i]})  # an episode after the update
     cfg = {"task": "cartpole_swingup", "method": "c2rl", "beta": 1.5, "seed": 0, "steps": 600, "background": "natural"}
@@ -865,17 +867,18 @@ def test_behaviour_table_says_what_each_run_did_window_by_window(tmp_path):
     cells = lambda run, window, text=text: [c.strip() for c in next(l for l in text.splitlines()
                                                                     if l.startswith(f"| {run} | {window} |")).strip("|").split("|")]
     first, second = cells("left", "0–300"), cells("left", "300–600")
-    assert first[2:5] == ["0.50–0.99", "2 of 3", "0.25"]  # |tanh μ| range, rows at the edge, least saturated
-    assert first[5] == f"{np.mean([0.0, 0.1, 0.2]):.2f}"  # collected actions beyond |a| > 0.99
-    assert first[6] == f"{np.mean(errors[:3]):.3f}"  # 2 (loss_reward − ½ log 2π): the reward head's squared error
-    assert first[7:9] == ["+9.5 (1 of 4 below)", "+2.5 (1 of 4 behind)"]  # evaluations at 0, 100, 200, 300
+    assert first[2:6] == ["0.50–0.99", "2 of 3", "5 → 0.5", "0.25"]  # |tanh μ| range, at the edge, σ, least saturated
+    assert first[6] == f"{np.mean([0.0, 0.1, 0.2]):.2f}"  # collected actions beyond |a| > 0.99
+    assert first[7] == f"{np.mean(errors[:3]):.3f}"  # 2 (loss_reward − ½ log 2π): the reward head's squared error
+    assert first[8:10] == ["+9.5 (1 of 4 below)", "+2.5 (1 of 4 behind)"]  # evaluations at 0, 100, 200, 300
     # samples − mode, both after the first update (50): the seed episode and the evaluation at 0 are out
-    assert first[9] == f"{np.mean(collected[:3]) - np.mean([25, 25, 50]):+.1f}"
-    assert second[2:4] == ["0.40–0.96", "1 of 3"] and second[6] == "0.100"
-    assert second[7:] == ["+41.0 (0 of 3 below)", "+10.0 (0 of 3 behind)", "+10.0"]  # 400, 500, 600 only
+    assert first[10] == f"{np.mean(collected[:3]) - np.mean([25, 25, 50]):+.1f}"
+    assert second[2:5] == ["0.40–0.96", "1 of 3", "8 → 12"] and second[7] == "0.100"
+    assert second[8:] == ["+41.0 (0 of 3 below)", "+10.0 (0 of 3 behind)", "+10.0"]  # 400, 500, 600 only
     assert "- left: at the edge (|tanh μ| ≥ 0.95) from 150 env steps; left it at 450 env steps and stayed below it to the last row (550)" in text
     assert cells("stays", "300–450 (so far)")[2:4] == ["0.70–0.95", "1 of 2"]  # a row at 300 is 0–300's
-    assert cells("stays", "0–300")[7:] == ["-", "-", "-"]  # no random actions, no training videos, no episodes
+    assert cells("stays", "0–300")[4] == "-"  # no σ logged
+    assert cells("stays", "0–300")[8:] == ["-", "-", "-"]  # no random actions, no training videos, no episodes
     assert "- stays: at the edge (|tanh μ| ≥ 0.95) from 150 env steps; on it at the last row (450 env steps: 0.95)" in text
     whole = experiments.behaviour_table(dirs, [], random)  # no horizons: the whole run (to its --steps) is one window
     assert cells("left", "0–600", whole)[3] == "3 of 6" and cells("stays", "0–450 (so far)", whole)[3] == "3 of 5"
