@@ -277,7 +277,7 @@ def keep(run_dir: Path, at: int, root: Path) -> str:
     run_dir, out = Path(run_dir), Path(root) / Path(run_dir).name
     if out.exists():
         return f"{run_dir.name}: kept already"
-    if not run_dir.exists():
+    if not started(run_dir):
         return f"{run_dir.name}: not at {at} env steps (not started)"
     run = read_run(run_dir)
     last = run["rows"][-1] if run["rows"] else {}
@@ -303,12 +303,18 @@ def keep(run_dir: Path, at: int, root: Path) -> str:
     return f"{run_dir.name}: kept as it stood at {at} env steps, in {out}"
 
 
+def started(run_dir: Path) -> bool:
+    """Whether c2rl.py has begun writing `run_dir`: a sweep makes the directory before the run
+    inside it writes its config.json and first rows."""
+    return (Path(run_dir) / "config.json").exists() and (Path(run_dir) / "metrics.jsonl").exists()
+
+
 def keep_all(run_dirs: list[Path], at: int, root: Path, watch: float = 0.0, say=print):
     """keep() of each run, the root checked first; with `watch` > 0, again every `watch` seconds
-    until each run is kept or has moved past `at` (a run directory not there yet is waited for)."""
+    until each run is kept or has moved past `at` (a run not started yet is waited for)."""
     rundir.check_outside_runs(Path(root) / "copy", f"--to {root}")
     for d in run_dirs:
-        if not watch or Path(d).exists():
+        if not watch or started(d):
             read_run(d)
     Path(root).mkdir(parents=True, exist_ok=True)
     pending = list(map(Path, run_dirs))
@@ -318,7 +324,7 @@ def keep_all(run_dirs: list[Path], at: int, root: Path, watch: float = 0.0, say=
             if not said.startswith(f"{d.name}: not at") or not watch:
                 pending.remove(d)
                 say(said)
-            elif d.exists() and read_run(d)["env_steps"] > at:
+            elif started(d) and read_run(d)["env_steps"] > at:
                 pending.remove(d)
                 say(f"{d.name}: moved past {at} env steps before it could be kept")
         if pending and not watch:

@@ -1072,9 +1072,11 @@ def test_keep_holds_a_run_as_it_stood_at_a_horizon_after_the_run_is_carried_on(t
     assert "kept already" in capsys.readouterr().out
     assert c2rl.load_checkpoint(kept / "run")["counters"]["env_steps"] == 400
     said, later = [], tmp_path / "runs" / "later"
-    sleep = lambda seconds: shutil.copytree(kept / "run", later, dirs_exist_ok=True)  # a run that starts later
+    starts = iter([lambda: later.mkdir(),  # a run that starts later: first the sweep's empty directory,
+                   lambda: shutil.copy2(kept / "run" / "config.json", later),  # then its config, no rows yet,
+                   lambda: shutil.copytree(kept / "run", later, dirs_exist_ok=True)])  # then its rows to 400
     with pytest.MonkeyPatch.context() as m:
-        m.setattr(experiments.time, "sleep", sleep)
+        m.setattr(experiments.time, "sleep", lambda seconds: next(starts)())
         experiments.keep_all([run, later], 400, tmp_path / "late", watch=1, say=said.append)  # watching
     assert said == ["run: moved past 400 env steps before it could be kept",
                     f"later: kept as it stood at 400 env steps, in {tmp_path / 'late' / 'later'}"]
