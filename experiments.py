@@ -1374,19 +1374,19 @@ def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = Non
     """What each run did between successive `horizons` (without them, from 0 to its --steps), from
     its training rows: its actor's |tanh μ| (actor_abs_mode: range, rows at the edge), its σ (the
     window's first and last row: shrinking as the actor settles, or growing until its samples are
-    random signs), the least
-    share of imagined actions beyond |a| > 0.99, the share of collected actions beyond it, the reward
-    head's squared error on the training batches (2 (loss_reward − ½ log 2π): the loss is the
-    unit-variance Gaussian's negative log-likelihood), and of its evaluations in the window the
-    held-out score's lead over random actions on the same episodes (given `random`, random_curves),
-    the training videos' lead over the held-out video, and the lead of the episodes it collected
-    after its first update (the actor's samples plus exploration noise, on training videos) over
-    its training-video evaluations after that update (its mode tanh(μ)): a mode far below its samples
-    is a policy the evaluations do not show. A window not yet reached ends at the run's last row, marked "so far".
-    Then, per run, edge_note. Runs without training rows are left out."""
+    random signs), the least share of imagined actions beyond |a| > 0.99, the share of collected
+    actions beyond it, the reward head's squared error on the training batches (2 (loss_reward −
+    ½ log 2π): the loss is the unit-variance Gaussian's negative log-likelihood), and of its
+    evaluations in the window the held-out score's lead over random actions on the same episodes
+    (given `random`, random_curves), the training videos' lead over the held-out video, and the lead
+    of the episodes it collected after its first update (the actor's samples plus exploration noise,
+    on training videos) over its training-video evaluations after that update (its mode tanh(μ)): a
+    mode far below its samples is a policy the evaluations do not show. A window not yet reached
+    ends at the run's last row, marked "so far". Then, per run, edge_note. Runs without training
+    rows are left out."""
     lines = [f"| run | env steps | actor \\|tanh μ\\| (range) | rows at the edge (≥ {EDGE}) | actor σ (first → last) | "
-             "imagined actions beyond "
-             "\\|a\\| > 0.99 (least) | collected actions beyond \\|a\\| > 0.99 | reward head's squared error | "
+             "imagined actions beyond \\|a\\| > 0.99 (least) | collected actions beyond \\|a\\| > 0.99 | "
+             "reward head's squared error | "
              "held-out − random actions (mean over evaluations) | training videos − held-out | "
              "collected − training videos (samples with noise − mode, means) |",
              "|-|-|-|-|-|-|-|-|-|-|-|"]
