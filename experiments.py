@@ -268,12 +268,19 @@ def publish(run_dirs: list[Path], root: Path) -> list[dict]:
     return done
 
 
+def started(run_dir: Path) -> bool:
+    """Whether c2rl.py has begun writing `run_dir`: a sweep makes the directory before the run
+    inside it writes its config.json and first rows."""
+    return (Path(run_dir) / "config.json").exists() and (Path(run_dir) / "metrics.jsonl").exists()
+
+
 def keep(run_dir: Path, at: int, root: Path) -> str:
     """A copy of a run as it stands at `at` env steps, in root/<run name>: its checkpoint,
     config.json, run.json and rows copied, its episodes hard-linked (written once, never changed;
     copied where a link cannot be made) — for analyze at `at` after the run has been carried on.
     Made only while the run's last row is its evaluation at `at` (a run finished there), checked
-    again on the copy's checkpoint; one already there is left as it is -> what was done, a line."""
+    again on the copy's checkpoint; one already there is left as it is -> what was done, a line
+    ("...: not at" while it may still get there)."""
     run_dir, out = Path(run_dir), Path(root) / Path(run_dir).name
     if out.exists():
         return f"{run_dir.name}: kept already"
@@ -281,6 +288,8 @@ def keep(run_dir: Path, at: int, root: Path) -> str:
         return f"{run_dir.name}: not at {at} env steps (not started)"
     run = read_run(run_dir)
     last = run["rows"][-1] if run["rows"] else {}
+    if run["env_steps"] > at:
+        return f"{run_dir.name}: moved past {at} env steps before it could be kept"
     if last.get("env_steps") != at or "eval_return" not in last:
         return f"{run_dir.name}: not at {at} env steps (its last row is at {run['env_steps']})"
     tmp = Path(root) / f".{run_dir.name}.keeping"
@@ -303,12 +312,6 @@ def keep(run_dir: Path, at: int, root: Path) -> str:
     return f"{run_dir.name}: kept as it stood at {at} env steps, in {out}"
 
 
-def started(run_dir: Path) -> bool:
-    """Whether c2rl.py has begun writing `run_dir`: a sweep makes the directory before the run
-    inside it writes its config.json and first rows."""
-    return (Path(run_dir) / "config.json").exists() and (Path(run_dir) / "metrics.jsonl").exists()
-
-
 def keep_all(run_dirs: list[Path], at: int, root: Path, watch: float = 0.0, say=print):
     """keep() of each run, the root checked first; with `watch` > 0, again every `watch` seconds
     until each run is kept or has moved past `at` (a run not started yet is waited for)."""
@@ -321,14 +324,9 @@ def keep_all(run_dirs: list[Path], at: int, root: Path, watch: float = 0.0, say=
     while pending:
         for d in list(pending):
             said = keep(d, at, root)
-            if not said.startswith(f"{d.name}: not at") or not watch:
+            if not said.startswith(f"{d.name}: not at") or not watch:  # without watch, once each
                 pending.remove(d)
                 say(said)
-            elif started(d) and read_run(d)["env_steps"] > at:
-                pending.remove(d)
-                say(f"{d.name}: moved past {at} env steps before it could be kept")
-        if pending and not watch:
-            break
         if pending:
             time.sleep(watch)
 
@@ -1396,10 +1394,7 @@ def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = Non
                              "train_return")) for d in run_dirs):
         if not len(run["curves"]["actor_abs_mode"][1]):
             continue
-        first_update = run["curves"]["actor_abs_mode"][0][0]
-        episode_steps, episode_returns = run["curves"]["train_return"]
-        by_agent = episode_steps > first_update  # the episodes before it are the random seed episodes
-        agent_steps, agent_returns = episode_steps[by_agent], episode_returns[by_agent]
+        first_update = run["curves"]["actor_abs_mode"][0][0]  # the episodes up to it are the seed episodes
         ends = sorted(horizons) or [run["config"].get("steps", run["env_steps"])]
         chance = None if random is None or run["dir"] not in random else np.asarray(random[run["dir"]], float)
         for low, high in zip([-1, *ends], ends):
@@ -1413,7 +1408,7 @@ def behaviour_table(run_dirs: list[Path], horizons=(), random: dict | None = Non
             held, train = run["returns"][evals], run["returns_train"][evals]
             lead = lambda x, word: f"{x.mean():+.1f} ({int((x < 0).sum())} of {len(x)} {word})" if len(x) and np.all(np.isfinite(x)) else "-"
             rand = chance[evals[:len(chance)]] if chance is not None else np.array([])  # random_curves: a prefix
-            collected_returns = agent_returns[(agent_steps > low) & (agent_steps <= high)]
+            collected_returns = column(run, "train_return", max(low, first_update), high)
             trained_mode = run["returns_train"][evals & (run["steps"] >= first_update)]  # evaluated after an update
             sampled_lead = (f"{collected_returns.mean() - trained_mode.mean():+.1f}" if len(collected_returns)
                             and len(trained_mode) and np.all(np.isfinite(trained_mode)) else "-")
