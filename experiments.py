@@ -213,6 +213,12 @@ def plot(run_dirs: list[str], out: str, title: str = "", names: list[str] | None
 RECORD = ("config.json", "run.json")  # with the rows a checkpoint covers: what docs/ keeps of a run
 
 
+def started(run_dir: Path) -> bool:
+    """Whether c2rl.py has begun writing `run_dir`: a sweep makes the directory before the run
+    inside it writes its config.json and first rows."""
+    return (Path(run_dir) / "config.json").exists() and (Path(run_dir) / "metrics.jsonl").exists()
+
+
 def settled_rows(run_dir: Path) -> bytes:
     """The rows of a run's metrics.jsonl that its latest checkpoint covers: the ones a resume keeps.
     Rows written after that checkpoint are provisional: a stop sets them aside and the resumed run
@@ -226,17 +232,25 @@ def settled_rows(run_dir: Path) -> bytes:
     return data
 
 
-def publish(run_dirs: list[Path], root: Path) -> list[dict]:
+def publish(run_dirs: list[Path], root: Path) -> tuple[list[dict], list[str]]:
     """Copy each run's record to root/<run name>/: config.json, run.json and the rows of
     metrics.jsonl its latest checkpoint covers (settled_rows: a published row is one the run can
-    never write again); never its episodes, checkpoints or videos -> [{"dir", "rows",
-    "env_steps"}]. Every run is checked before anything is written: a record already there whose
-    rows are not a prefix of the run's (a run of that name started anew, or rows the run no longer
-    has) is refused, so a copy can lengthen a record, never replace it."""
+    never write again); never its episodes, checkpoints or videos -> ([{"dir", "rows",
+    "env_steps"}], a line for each run set aside because a sweep has only just begun it: not
+    started, or no row checkpointed yet; ValueError when every run is). Every run is checked before
+    anything is written: a record already there whose rows are not a prefix of the run's (a run of
+    that name started anew, or rows the run no longer has) is refused, so a copy can lengthen a
+    record, never replace it."""
     rundir.check_outside_runs(Path(root) / "record", f"--to {root}")
-    plans = []
+    plans, waiting = [], []
     for d in map(Path, run_dirs):
+        if d.is_dir() and not started(d):
+            waiting.append(f"{d.name}: not started yet (no config.json / metrics.jsonl)")
+            continue
         read_run(d)  # a c2rl run directory with valid rows
+        if not (d / "checkpoints" / "latest.pt").exists():
+            waiting.append(f"{d.name}: no checkpoint yet, so no row is settled")
+            continue
         out = Path(root) / d.name
         if out.resolve() == d.resolve():
             raise ValueError(f"{d}: --to {root} is the run's own directory; give another ROOT")
@@ -244,12 +258,15 @@ def publish(run_dirs: list[Path], root: Path) -> list[dict]:
             raise ValueError(f"{d}: two of the runs given are named {d.name}")
         data = settled_rows(d)
         if not data:
-            raise ValueError(f"{d}: its checkpoint covers no row yet: nothing to publish")
+            waiting.append(f"{d.name}: its checkpoint covers no row yet")
+            continue
         old = out / "metrics.jsonl"
         if old.exists() and not data.startswith(old.read_bytes()):
             raise ValueError(f"{old} is not a prefix of {d}'s rows (a run of that name started anew, "
                              f"or rows it no longer has): refused, nothing was written")
         plans.append((d, out, data))
+    if not plans:
+        raise ValueError(f"nothing to publish yet: {'; '.join(waiting)}")
     if Path(root).exists() and not Path(root).is_dir():
         raise ValueError(f"--to {root} is a file, not a directory")
     try:
@@ -265,13 +282,7 @@ def publish(run_dirs: list[Path], root: Path) -> list[dict]:
         rundir.atomic_write(out / "metrics.jsonl", lambda tmp, data=data: tmp.write_bytes(data))
         last = json.loads(rundir.rows_and_last(data)[1])["env_steps"]
         done.append({"dir": out, "rows": data.count(b"\n"), "env_steps": last})
-    return done
-
-
-def started(run_dir: Path) -> bool:
-    """Whether c2rl.py has begun writing `run_dir`: a sweep makes the directory before the run
-    inside it writes its config.json and first rows."""
-    return (Path(run_dir) / "config.json").exists() and (Path(run_dir) / "metrics.jsonl").exists()
+    return done, waiting
 
 
 def keep(run_dir: Path, at: int, root: Path) -> str:
@@ -1664,8 +1675,11 @@ def main(argv=None) -> int:
             if args.response is not None:
                 print(f"wrote {response_figure(dirs, args.horizons, Path(args.response), random)}")
         elif args.command == "publish":
-            for r in publish([Path(d) for d in args.runs], Path(args.to)):
+            done, waiting = publish([Path(d) for d in args.runs], Path(args.to))
+            for r in done:
                 print(f"published {r['dir']}: {r['rows']} rows, to {r['env_steps']} env steps")
+            for line in waiting:
+                print(f"set aside {line}")
         elif args.command == "keep":
             if args.at < 1 or args.watch < 0:
                 raise ValueError("--at must be env steps >= 1 and --watch seconds >= 0")

@@ -348,6 +348,21 @@ def test_publish_copies_the_rows_a_checkpoint_covers_and_never_shortens_a_record
     assert experiments.main(["publish", str(run), "--to", str(docs)]) == 2
     assert {p.name: p.read_bytes() for p in out.iterdir()} == published
 
+    # a sweep's runs as they stand: one just begun (no checkpoint yet), one whose directory the sweep
+    # has made but whose run has written nothing: both set aside, the others published
+    fresh = tmp_path / "fresh" / "cartpole_swingup__c2rl__beta0__seed0"
+    fresh.mkdir()
+    capsys.readouterr()
+    assert experiments.main(["publish", str(run), str(fresh), str(restarted), "--to", str(tmp_path / "sweep")]) == 0
+    said = capsys.readouterr().out
+    assert f"set aside {run.name}: no checkpoint yet" in said and f"set aside {fresh.name}: not started" in said
+    assert sorted(p.name for p in (tmp_path / "sweep").iterdir()) == [restarted.name]
+    assert experiments.main(["publish", str(run), str(fresh), "--to", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "nothing to publish yet" in err
+    assert not (tmp_path / "none").exists()
+    assert experiments.main(["publish", str(tmp_path / "no-such-run"), "--to", str(docs)]) == 2  # a typo is no run
+
 
 def test_experiments_plot_groups_seeds_into_mean_and_std(tmp_path):
     for seed, offset in ((0, 0.0), (1, 10.0)):
